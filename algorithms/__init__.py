@@ -1,0 +1,1 @@
+"""Learning algorithms, registered through the ``offbench.algorithms`` entry points."""

@@ -1,0 +1,1 @@
+"""Environments: the batched offloading env core and the scenarios built on it."""

@@ -1,0 +1,325 @@
+"""Trace banks: the input streams an offloading env replays.
+
+The stream x_0..x_{T-1} does not depend on the agent's actions, so every scenario generates (or
+loads) its traces up front as tensors of shape ``[num_traces, T, ...]`` and the env only indexes
+them. A :class:`TraceBank` holds, per trace and step, the ground-truth label, the robot model's and
+the cloud model's prediction and confidence, the input features phi(x_t) and, optionally, an
+embedding of the input that the env uses to measure how far the current input is from the one a
+cached prediction was made on.
+
+Banks round-trip through Parquet (one row per ``(trace_id, t)``) so that users can bring recorded
+traces; the file's metadata records where the bank came from.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+__all__ = ["TraceBank", "TraceFileError", "METADATA_KEY"]
+
+#: Key of the JSON blob offbench stores in a traces file's Parquet schema metadata.
+METADATA_KEY = b"offbench"
+
+_REQUIRED_COLUMNS: dict[str, str] = {
+    "trace_id": "integer",
+    "t": "integer",
+    "label": "integer",
+    "robot_pred": "integer",
+    "robot_conf": "floating",
+    "cloud_pred": "integer",
+    "cloud_conf": "floating",
+}
+_FEATURE_PREFIX = "feat_"
+_EMBEDDING_PREFIX = "emb_"
+
+
+class TraceFileError(ValueError):
+    """A traces file that cannot be read as a trace bank (the message names the problem)."""
+
+
+@dataclass(frozen=True, eq=False)
+class TraceBank:
+    """A bank of ``N`` traces of horizon ``T``.
+
+    Attributes:
+        label: ``[N, T]`` int64 ground truth.
+        robot_pred: ``[N, T]`` int64 prediction of the on-board model.
+        robot_conf: ``[N, T]`` float32 confidence of the on-board model, in [0, 1].
+        cloud_pred: ``[N, T]`` int64 prediction of the cloud model.
+        cloud_conf: ``[N, T]`` float32 confidence of the cloud model, in [0, 1].
+        features: ``[N, T, F]`` float32 input features phi(x_t), already scaled to about [0, 1].
+        feature_names: names of the ``F`` feature columns.
+        num_classes: number of label values (labels are ``0..num_classes-1``).
+        embedding: optional ``[N, T, D]`` float32 input embedding; when present the env exposes
+            the distance between the current input and the inputs cached predictions were made on.
+        distance_scale: the env divides squared embedding distances by this (4 for unit vectors).
+        trace_ids: ``[N]`` int64 stable ids of the traces (row ``i`` is trace ``trace_ids[i]``).
+        provenance: where the bank came from (generator, version, seed, split, parameters).
+    """
+
+    label: torch.Tensor
+    robot_pred: torch.Tensor
+    robot_conf: torch.Tensor
+    cloud_pred: torch.Tensor
+    cloud_conf: torch.Tensor
+    features: torch.Tensor
+    feature_names: tuple[str, ...]
+    num_classes: int
+    embedding: torch.Tensor | None = None
+    distance_scale: float = 4.0
+    trace_ids: torch.Tensor | None = None
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.label.ndim != 2:
+            raise ValueError(f"label must be [num_traces, T], got shape {tuple(self.label.shape)}")
+        shape = self.label.shape
+        for name in ("robot_pred", "robot_conf", "cloud_pred", "cloud_conf"):
+            value = getattr(self, name)
+            if value.shape != shape:
+                raise ValueError(f"{name} has shape {tuple(value.shape)}, expected {tuple(shape)}")
+        if self.features.shape[:2] != shape or self.features.ndim != 3:
+            raise ValueError(
+                f"features must be [num_traces, T, F] with [num_traces, T] = {tuple(shape)}, "
+                f"got {tuple(self.features.shape)}"
+            )
+        if len(self.feature_names) != self.features.shape[-1]:
+            raise ValueError(
+                f"{len(self.feature_names)} feature names for {self.features.shape[-1]} features"
+            )
+        if self.embedding is not None and self.embedding.shape[:2] != shape:
+            raise ValueError(f"embedding must be [num_traces, T, D], got {tuple(self.embedding.shape)}")
+        for name in ("label", "robot_pred", "cloud_pred"):
+            value = getattr(self, name)
+            if value.numel() and (int(value.min()) < 0 or int(value.max()) >= self.num_classes):
+                raise ValueError(f"{name} values must lie in [0, {self.num_classes - 1}]")
+        for name in ("robot_conf", "cloud_conf"):
+            value = getattr(self, name)
+            if value.numel() and (float(value.min()) < 0.0 or float(value.max()) > 1.0):
+                raise ValueError(f"{name} values must lie in [0, 1]")
+        if self.trace_ids is None:
+            object.__setattr__(self, "trace_ids", torch.arange(shape[0], dtype=torch.int64))
+        elif self.trace_ids.shape != (shape[0],):
+            raise ValueError("trace_ids must have one entry per trace")
+
+    # ------------------------------------------------------------------ shape
+    @property
+    def num_traces(self) -> int:
+        """Number of traces ``N``."""
+        return int(self.label.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        """Steps per trace ``T``."""
+        return int(self.label.shape[1])
+
+    def subset(self, rows: torch.Tensor | list[int]) -> TraceBank:
+        """The bank restricted to the given rows (trace ids are kept)."""
+        rows = torch.as_tensor(rows, dtype=torch.int64)
+        return TraceBank(
+            label=self.label[rows],
+            robot_pred=self.robot_pred[rows],
+            robot_conf=self.robot_conf[rows],
+            cloud_pred=self.cloud_pred[rows],
+            cloud_conf=self.cloud_conf[rows],
+            features=self.features[rows],
+            feature_names=self.feature_names,
+            num_classes=self.num_classes,
+            embedding=None if self.embedding is None else self.embedding[rows],
+            distance_scale=self.distance_scale,
+            trace_ids=self.trace_ids[rows],
+            provenance=dict(self.provenance),
+        )
+
+    def pairwise_distance(self) -> torch.Tensor:
+        """Scaled squared distances between the embeddings of every pair of steps of a trace.
+
+        Returns:
+            ``[N, T, T]`` float32, ``d[n, t, s] = |e[n, t] - e[n, s]|^2 / distance_scale``, clipped
+            to [0, 1]. Computed once per bank and cached (the env reads it every step).
+        """
+        cached = self.__dict__.get("_pairwise")
+        if cached is not None:
+            return cached
+        if self.embedding is None:
+            raise ValueError("this trace bank has no embedding")
+        chunks = []
+        for start in range(0, self.num_traces, 256):
+            e = self.embedding[start : start + 256]
+            sq = (e * e).sum(-1)
+            d = sq[:, :, None] + sq[:, None, :] - 2.0 * e @ e.transpose(1, 2)
+            chunks.append((d / self.distance_scale).clamp_(0.0, 1.0))
+        out = torch.cat(chunks).contiguous()
+        object.__setattr__(self, "_pairwise", out)
+        return out
+
+    # ---------------------------------------------------------------- parquet
+    def to_frame(self) -> pd.DataFrame:
+        """One row per ``(trace_id, t)`` with the columns of the traces file format."""
+        n, horizon = self.num_traces, self.horizon
+        columns: dict[str, np.ndarray] = {
+            "trace_id": self.trace_ids.repeat_interleave(horizon).numpy(),
+            "t": np.tile(np.arange(horizon, dtype=np.int64), n),
+            "label": self.label.reshape(-1).numpy(),
+            "robot_pred": self.robot_pred.reshape(-1).numpy(),
+            "robot_conf": self.robot_conf.reshape(-1).numpy(),
+            "cloud_pred": self.cloud_pred.reshape(-1).numpy(),
+            "cloud_conf": self.cloud_conf.reshape(-1).numpy(),
+        }
+        flat_features = self.features.reshape(n * horizon, -1).numpy()
+        for i, name in enumerate(self.feature_names):
+            columns[_FEATURE_PREFIX + name] = flat_features[:, i]
+        if self.embedding is not None:
+            flat_emb = self.embedding.reshape(n * horizon, -1).numpy()
+            width = len(str(flat_emb.shape[1] - 1))
+            for i in range(flat_emb.shape[1]):
+                columns[f"{_EMBEDDING_PREFIX}{i:0{max(3, width)}d}"] = flat_emb[:, i]
+        return pd.DataFrame(columns)
+
+    def metadata(self) -> dict[str, Any]:
+        """The bank's own metadata (what :meth:`from_parquet` needs beyond the columns)."""
+        return {
+            "format": "offbench-traces",
+            "format_version": 1,
+            "num_classes": self.num_classes,
+            "horizon": self.horizon,
+            "feature_names": list(self.feature_names),
+            "distance_scale": self.distance_scale,
+            "provenance": self.provenance,
+        }
+
+    def to_parquet(self, path: str | Path, extra_metadata: dict[str, Any] | None = None) -> Path:
+        """Write the bank to a Parquet file (atomically: temp file, then rename).
+
+        Args:
+            path: destination file.
+            extra_metadata: merged into the JSON metadata (the env adds its dynamics there).
+
+        Returns:
+            The path written.
+        """
+        path = Path(path)
+        meta = self.metadata()
+        if extra_metadata:
+            meta.update(extra_metadata)
+        table = pa.Table.from_pandas(self.to_frame(), preserve_index=False)
+        schema_meta = dict(table.schema.metadata or {})
+        schema_meta[METADATA_KEY] = json.dumps(meta, sort_keys=True).encode()
+        table = table.replace_schema_metadata(schema_meta)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        pq.write_table(table, tmp)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def from_parquet(cls, path: str | Path) -> TraceBank:
+        """Read a traces file, validating its schema.
+
+        The file needs the columns ``trace_id, t, label, robot_pred, robot_conf, cloud_pred,
+        cloud_conf`` (integers and floats as named), any number of ``feat_<name>`` float columns
+        and optionally ``emb_<i>`` embedding columns; every trace must have the steps ``0..T-1``.
+
+        Raises:
+            TraceFileError: naming the missing or mistyped column, or the inconsistency found.
+        """
+        path = Path(path)
+        if not path.exists():
+            raise TraceFileError(f"traces file not found: {path}")
+        try:
+            table = pq.read_table(path)
+        except Exception as exc:  # pyarrow raises several types for a corrupt file
+            raise TraceFileError(f"{path} is not a readable Parquet file: {exc}") from exc
+        frame = table.to_pandas()
+        raw_meta = (table.schema.metadata or {}).get(METADATA_KEY)
+        meta: dict[str, Any] = json.loads(raw_meta) if raw_meta else {}
+        return cls.from_frame(frame, meta, source=str(path))
+
+    @classmethod
+    def from_frame(
+        cls, frame: pd.DataFrame, meta: dict[str, Any] | None = None, source: str = "frame"
+    ) -> TraceBank:
+        """Build a bank from a frame in the traces file format (see :meth:`from_parquet`)."""
+        meta = meta or {}
+        for column, kind in _REQUIRED_COLUMNS.items():
+            if column not in frame.columns:
+                raise TraceFileError(f"{source}: missing column {column!r}")
+            dtype = frame[column].dtype
+            ok = (
+                pd.api.types.is_integer_dtype(dtype)
+                if kind == "integer"
+                else pd.api.types.is_float_dtype(dtype) or pd.api.types.is_integer_dtype(dtype)
+            )
+            if not ok:
+                raise TraceFileError(f"{source}: column {column!r} must be {kind}, got {dtype}")
+        feature_cols = [c for c in frame.columns if c.startswith(_FEATURE_PREFIX)]
+        emb_cols = sorted(c for c in frame.columns if c.startswith(_EMBEDDING_PREFIX))
+        for column in feature_cols + emb_cols:
+            if not pd.api.types.is_numeric_dtype(frame[column].dtype):
+                raise TraceFileError(
+                    f"{source}: column {column!r} must be numeric, got {frame[column].dtype}"
+                )
+        if frame[list(_REQUIRED_COLUMNS) + feature_cols + emb_cols].isna().any().any():
+            bad = [c for c in frame.columns if frame[c].isna().any()]
+            raise TraceFileError(f"{source}: missing values in column(s) {bad}")
+        frame = frame.sort_values(["trace_id", "t"], kind="stable")
+        ids, counts = np.unique(frame["trace_id"].to_numpy(), return_counts=True)
+        if len(ids) == 0:
+            raise TraceFileError(f"{source}: no rows")
+        horizon = int(counts[0])
+        if (counts != horizon).any():
+            raise TraceFileError(f"{source}: traces have different lengths {sorted(set(counts))}")
+        t = frame["t"].to_numpy().reshape(len(ids), horizon)
+        if not (t == np.arange(horizon)).all():
+            raise TraceFileError(f"{source}: every trace must have the steps t = 0..{horizon - 1}")
+
+        def grid(column: str, dtype: torch.dtype) -> torch.Tensor:
+            values = frame[column].to_numpy().reshape(len(ids), horizon)
+            return torch.as_tensor(np.ascontiguousarray(values)).to(dtype)
+
+        label = grid("label", torch.int64)
+        num_classes = int(
+            meta.get(
+                "num_classes",
+                1 + max(int(frame[c].max()) for c in ("label", "robot_pred", "cloud_pred")),
+            )
+        )
+        if feature_cols:
+            features = torch.as_tensor(
+                frame[feature_cols].to_numpy(np.float32).reshape(len(ids), horizon, -1)
+            )
+        else:
+            features = torch.zeros(len(ids), horizon, 0)
+        embedding = None
+        if emb_cols:
+            embedding = torch.as_tensor(
+                frame[emb_cols].to_numpy(np.float32).reshape(len(ids), horizon, -1)
+            )
+        provenance = dict(meta.get("provenance", {}))
+        provenance.setdefault("source", source)
+        try:
+            return cls(
+                label=label,
+                robot_pred=grid("robot_pred", torch.int64),
+                robot_conf=grid("robot_conf", torch.float32),
+                cloud_pred=grid("cloud_pred", torch.int64),
+                cloud_conf=grid("cloud_conf", torch.float32),
+                features=features,
+                feature_names=tuple(c[len(_FEATURE_PREFIX) :] for c in feature_cols),
+                num_classes=num_classes,
+                embedding=embedding,
+                distance_scale=float(meta.get("distance_scale", 4.0)),
+                trace_ids=torch.as_tensor(ids, dtype=torch.int64),
+                provenance=provenance,
+            )
+        except ValueError as exc:
+            raise TraceFileError(f"{source}: {exc}") from exc

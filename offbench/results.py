@@ -1,0 +1,147 @@
+"""Result files: one directory per cell, written atomically, concatenated by glob.
+
+A run directory holds ``run.json`` (resolved config, status, timings, versions) and, for a
+finished run, ``episodes.parquet`` (one row per evaluation episode). Every file is written to a
+temporary name and renamed into place, and ``run.json`` is written last, so a crash loses at most
+the cell in progress and a rerun can tell finished cells from the rest.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+__all__ = [
+    "atomic_write_text",
+    "atomic_write_json",
+    "atomic_write_parquet",
+    "read_run",
+    "load_episodes",
+    "ResultsError",
+    "versions",
+    "git_commit",
+]
+
+RUN_FILE = "run.json"
+EPISODES_FILE = "episodes.parquet"
+
+
+class ResultsError(ValueError):
+    """A results directory that cannot be read (the message says why)."""
+
+
+def _tmp(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write text to ``path`` through a temporary file and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp(path)
+    tmp.write_text(text)
+    tmp.replace(path)
+    return path
+
+
+def atomic_write_json(path: str | Path, obj: Any) -> Path:
+    """Write ``obj`` as indented JSON, atomically."""
+    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
+
+
+def atomic_write_parquet(path: str | Path, frame: pd.DataFrame) -> Path:
+    """Write a frame as Parquet, atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp(path)
+    frame.to_parquet(tmp, index=False)
+    tmp.replace(path)
+    return path
+
+
+def read_run(run_dir: str | Path) -> dict[str, Any] | None:
+    """The run.json of a run directory, or None if there is none (or it is unreadable)."""
+    path = Path(run_dir) / RUN_FILE
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def load_episodes(results_dir: str | Path) -> tuple[pd.DataFrame, list[dict[str, Any]]]:
+    """Concatenate the episodes tables of every finished run under a directory.
+
+    Returns:
+        ``(episodes, failed)``: all rows of runs whose status is ``ok``, and the run.json of
+        every run that failed (so callers can say which were left out).
+
+    Raises:
+        ResultsError: if the directory does not exist, holds no finished run, or a table is corrupt.
+    """
+    root = Path(results_dir)
+    if not root.is_dir():
+        raise ResultsError(f"results directory not found: {root}")
+    frames, failed = [], []
+    for run_file in sorted(root.rglob(RUN_FILE)):
+        run = read_run(run_file.parent)
+        if run is None:
+            raise ResultsError(f"{run_file} is not valid JSON")
+        if run.get("status") != "ok":
+            failed.append(run)
+            continue
+        table = run_file.parent / EPISODES_FILE
+        try:
+            frames.append(pd.read_parquet(table))
+        except Exception as exc:
+            raise ResultsError(f"{table} cannot be read: {exc}") from exc
+    if not frames:
+        raise ResultsError(f"no finished runs under {root} ({len(failed)} failed)")
+    return pd.concat(frames, ignore_index=True), failed
+
+
+def git_commit(path: str | Path | None = None) -> str | None:
+    """The commit of the git checkout holding ``path`` (this package by default), if any.
+
+    A ``-dirty`` suffix marks uncommitted changes.
+    """
+    where = Path(path) if path else Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(where), "rev-parse", "HEAD"],
+            capture_output=True, text=True, timeout=5, check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(where), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, timeout=5, check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return commit + ("-dirty" if dirty else "") if commit else None
+
+
+def versions() -> dict[str, Any]:
+    """Versions of offbench and the libraries that decide its numbers."""
+    import numpy
+    import tensordict
+    import torch
+    import torchrl
+
+    from . import __version__
+
+    return {
+        "offbench": __version__,
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
+        "numpy": numpy.__version__,
+        "pandas": pd.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "git_commit": git_commit(),
+    }
