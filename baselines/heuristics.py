@@ -143,16 +143,16 @@ class ThresholdPolicy(HeuristicPolicy):
 
     Args:
         env: the env.
-        threshold: confidence threshold in [0, 1].
+        threshold: confidence threshold in [0, 1] (or one per env slot, for sweeps).
     """
 
-    def __init__(self, env: Any, threshold: float = 0.5) -> None:
+    def __init__(self, env: Any, threshold: float | torch.Tensor = 0.5) -> None:
         super().__init__(env)
-        self.threshold = float(threshold)
+        self.threshold = threshold if isinstance(threshold, torch.Tensor) else float(threshold)
 
     def thresholds(self, obs: torch.Tensor) -> torch.Tensor:
         """The threshold to compare each confidence with."""
-        return torch.full(obs.shape[:-1], self.threshold)
+        return torch.as_tensor(self.threshold, dtype=obs.dtype).expand(obs.shape[:-1])
 
     def act(self, obs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         unsure = self.col(obs, "robot_conf") < self.thresholds(obs)
@@ -201,10 +201,11 @@ class BudgetAwarePolicy(HeuristicPolicy):
 
     Args:
         env: the env.
-        distance: scaled squared distance above which the input counts as changed.
+        distance: scaled squared distance above which the input counts as changed (or one per
+            env slot, for sweeps).
     """
 
-    def __init__(self, env: Any, distance: float = 0.25) -> None:
+    def __init__(self, env: Any, distance: float | torch.Tensor = 0.25) -> None:
         super().__init__(env)
         missing = {"robot_dist", "cloud_dist"} - set(self.names)
         if missing:
@@ -212,7 +213,7 @@ class BudgetAwarePolicy(HeuristicPolicy):
                 f"budget-aware needs the observation entries {sorted(missing)}, which this env's "
                 "traces do not provide (they need an input embedding)"
             )
-        self.distance = float(distance)
+        self.distance = distance if isinstance(distance, torch.Tensor) else float(distance)
 
     def act(self, obs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         t, budget, used = self.counts(obs)
@@ -234,27 +235,45 @@ class BudgetAwarePolicy(HeuristicPolicy):
 # ----------------------------------------------------------------------------- tuning
 def sweep_on_validation(
     ctx: BuildContext,
-    make_policy: Callable[[float], HeuristicPolicy],
+    make_policy: Callable[[Any, torch.Tensor], HeuristicPolicy],
     values: Sequence[float],
+    *,
+    max_envs: int = 4096,
 ) -> tuple[float, dict[float, float]]:
     """Pick the parameter value with the best mean return on validation traces.
 
     Every candidate plays the same validation episodes (the evaluation protocol's budget
-    fractions, one trial) so the comparison is paired.
+    fractions, one trial), so the comparison is paired; candidates run side by side in one batched
+    env, each slot with its own parameter value.
+
+    Args:
+        ctx: the build context (its ``make_env`` gives the validation split).
+        make_policy: ``make_policy(env, param)`` with ``param`` a ``[num_envs]`` tensor of values.
+        values: the candidate values.
+        max_envs: the most env slots played at once.
 
     Returns:
         ``(best value, {value: mean validation return})``; ties go to the first value.
     """
-    from ..evaluation import EvalProtocol, evaluate_policy
+    from ..evaluation import EvalProtocol, play_schedule
 
-    env = ctx.make_env(split="val")
     base = ctx.protocol or EvalProtocol()
-    protocol = EvalProtocol(num_traces=env.bank.num_traces, budget_fracs=base.budget_fracs, trials=1)
+    probe = ctx.make_env(split="val", num_envs=1)
+    protocol = EvalProtocol(num_traces=probe.bank.num_traces, budget_fracs=base.budget_fracs, trials=1)
+    rows, _, budgets = protocol.trial_schedule(probe.horizon)
+    per_candidate = rows.numel()
+    chunk = max(1, max_envs // per_candidate)
+    values = [float(v) for v in values]
     scores: dict[float, float] = {}
-    for value in values:
-        frame = evaluate_policy(env, make_policy(value), protocol, seed=ctx.seed)
-        scores[float(value)] = float(frame["return"].mean())
-    best = max(scores, key=lambda v: (scores[v], -list(scores).index(v)))
+    for start in range(0, len(values), chunk):
+        part = values[start : start + chunk]
+        env = ctx.make_env(split="val", num_envs=len(part) * per_candidate)
+        # Slot i plays episode i, so candidate i // per_candidate owns it.
+        param = torch.tensor(part).repeat_interleave(per_candidate)
+        frame = play_schedule(env, make_policy(env, param), rows.repeat(len(part)), budgets.repeat(len(part)))
+        means = frame["return"].to_numpy().reshape(len(part), per_candidate).mean(axis=1)
+        scores.update({v: float(m) for v, m in zip(part, means)})
+    best = max(values, key=lambda v: (scores[v], -values.index(v)))
     return best, scores
 
 
@@ -267,7 +286,7 @@ def _build_threshold(ctx: BuildContext) -> ThresholdPolicy:
     if ctx.config.get("threshold") is not None:
         return ThresholdPolicy(ctx.env, float(ctx.config["threshold"]))
     best, scores = sweep_on_validation(
-        ctx, lambda th: ThresholdPolicy(ctx.env, th), _grid(0.0, 1.0, float(ctx.config["step"]))
+        ctx, ThresholdPolicy, _grid(0.0, 1.0, float(ctx.config["step"]))
     )
     policy = ThresholdPolicy(ctx.env, best)
     policy.tuning = {"parameter": "threshold", "best": best, "validation_returns": scores}
@@ -283,7 +302,7 @@ def _build_budget_aware(ctx: BuildContext) -> BudgetAwarePolicy:
     if ctx.config.get("distance") is not None:
         return BudgetAwarePolicy(ctx.env, float(ctx.config["distance"]))
     best, scores = sweep_on_validation(
-        ctx, lambda d: BudgetAwarePolicy(ctx.env, d), _grid(0.05, 0.5, float(ctx.config["step"]))
+        ctx, BudgetAwarePolicy, _grid(0.05, 0.5, float(ctx.config["step"]))
     )
     policy = BudgetAwarePolicy(ctx.env, best)
     policy.tuning = {"parameter": "distance", "best": best, "validation_returns": scores}

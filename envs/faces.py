@@ -99,8 +99,9 @@ def make_faces(
         config = FaceDataConfig(seed=data_seed)
         banks = build_face_banks(
             config,
-            splits=((split, int(size)),),
+            splits={split: int(size)},
             horizon=horizon,
+            seed=data_seed,
             segment_mean=segment_mean,
             p_seen=p_seen,
             refresh_every=refresh_every,

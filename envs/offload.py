@@ -169,16 +169,11 @@ class OffloadEnv(EnvBase):
         )
         if self.privileged:
             horizon = self.horizon
-            k = self.bank.num_classes
             spec["privileged"] = Composite(
-                label=Bounded(low=0, high=k - 1, shape=(*b, horizon), dtype=torch.int64),
-                robot_pred=Bounded(low=0, high=k - 1, shape=(*b, horizon), dtype=torch.int64),
-                robot_conf=Bounded(low=0.0, high=1.0, shape=(*b, horizon), dtype=torch.float32),
-                cloud_pred=Bounded(low=0, high=k - 1, shape=(*b, horizon), dtype=torch.int64),
-                cloud_conf=Bounded(low=0.0, high=1.0, shape=(*b, horizon), dtype=torch.float32),
+                row=Bounded(low=0, high=self.bank.num_traces - 1, shape=b, dtype=torch.int64),
+                trace_id=Unbounded(shape=b, dtype=torch.int64),
                 budget=Bounded(low=0, high=horizon, shape=b, dtype=torch.int64),
                 decision=Bounded(low=0, high=3 * horizon, shape=b, dtype=torch.int64),
-                trace_id=Unbounded(shape=b, dtype=torch.int64),
                 shape=b,
             )
         self.observation_spec = spec
@@ -334,7 +329,8 @@ class OffloadEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         horizon = self.horizon
         action = tensordict.get("action").reshape(self.num_envs).long()
-        t = self._t
+        # Stepping a finished episode without a reset is the caller's error; keep indices valid.
+        t = self._t.clamp(max=horizon - 1)
         idx = self._row * horizon + t
 
         # Conversion rules of docs/dynamics.md: no budget turns a cloud query into a robot query;
@@ -455,24 +451,32 @@ class OffloadEnv(EnvBase):
         mask = torch.stack([self._r_tau >= 0, self._c_tau >= 0, robot_free, cloud_ok], dim=-1)
         out: dict[str, Any] = {"observation": obs, "action_mask": mask}
         if self.privileged:
-            rows = self._row
-            out["privileged"] = (
-                {
-                    "label": self.bank.label[rows],
-                    "robot_pred": self.bank.robot_pred[rows],
-                    "robot_conf": self.bank.robot_conf[rows],
-                    "cloud_pred": self.bank.cloud_pred[rows],
-                    "cloud_conf": self.bank.cloud_conf[rows],
-                    "budget": self._budget.clone(),
-                    "decision": self._decision.clone(),
-                    "trace_id": self.bank.trace_ids[rows],
-                }
-            )
+            out["privileged"] = {
+                "row": self._row.clone(),
+                "trace_id": self.bank.trace_ids[self._row],
+                "budget": self._budget.clone(),
+                "decision": self._decision.clone(),
+            }
         return out
 
     def _wrap(self, source: dict[str, Any]) -> TensorDict:
         # The hot path: values are built here with the right shapes, so skip tensordict's checks.
         return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
+
+    def episode_trace(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The whole trace of the episodes replaying bank ``rows`` (privileged: oracle only).
+
+        The ``"privileged"`` key of a privileged env says which row each slot replays; copying
+        whole traces into every step would cost more than all the rest of a step, so the oracle
+        reads them here, once per episode.
+
+        Returns:
+            ``label``, ``robot_pred``, ``robot_conf``, ``cloud_pred``, ``cloud_conf``, each
+            ``[len(rows), T]``.
+        """
+        if not self.privileged:
+            raise RuntimeError("episode_trace is for the oracle: build the env with privileged=True")
+        return {name: getattr(self.bank, name)[rows] for name in _PRIVILEGED_TRACE}
 
     # --------------------------------------------------------------- metadata
     def describe(self) -> dict[str, Any]:

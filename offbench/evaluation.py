@@ -20,7 +20,7 @@ from torchrl.envs.utils import ExplorationType
 
 from .envs.offload import DEFAULT_BUDGET_FRACS, budget_from_fraction
 
-__all__ = ["EvalProtocol", "evaluate_policy", "derive_seed", "EPISODE_COLUMNS"]
+__all__ = ["EvalProtocol", "evaluate_policy", "play_schedule", "derive_seed", "EPISODE_COLUMNS"]
 
 #: Columns of the per-episode table :func:`evaluate_policy` returns (the pipeline adds run_id,
 #: env_id, env_config, algo and seed in front).
@@ -102,15 +102,109 @@ class EvalProtocol:
         return rows, fracs, budgets
 
 
-def _max_decisions(env: Any) -> int:
-    return env.horizon * (3 if env.protocol == "staged" else 1)
+def play_schedule(env: Any, policy: Any, rows: torch.Tensor, budgets: torch.Tensor) -> pd.DataFrame:
+    """Play given episodes with a policy through a TorchRL Collector; one row per episode.
+
+    Episode ``i`` (bank row ``rows[i]``, ``budgets[i]`` cloud queries) goes to env slot
+    ``i % num_envs``. The collector gathers ``num_envs * T`` frames per batch, and batches are
+    summed into the per-episode totals until every scheduled episode has finished, so memory stays
+    bounded however long staged episodes get.
+
+    Returns:
+        A frame with ``episode`` (the index ``i``) and the per-episode totals of
+        :data:`EPISODE_COLUMNS`.
+
+    Raises:
+        RuntimeError: if a scheduled episode did not finish in the most decisions it can take.
+    """
+    num_episodes = int(rows.numel())
+    per_slot = -(-num_episodes // env.num_envs)
+    decisions = 3 if env.protocol == "staged" else 1
+    frames = env.num_envs * env.horizon
+    max_batches = per_slot * decisions
+    env.set_schedule(rows, budgets)
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=frames,
+        total_frames=frames * max_batches,
+        exploration_type=ExplorationType.DETERMINISTIC,
+        auto_register_policy_transforms=False,
+        trust_policy=True,
+        # Everything is on the CPU; saying so spares the collector a device cast per step.
+        policy_device="cpu",
+        env_device="cpu",
+        storing_device="cpu",
+        # Each batch is summed right away, so the collector need not hand out a copy.
+        return_same_td=True,
+    )
+    totals: dict[str, torch.Tensor] = {}
+    try:
+        for batch in collector:
+            for key, value in _episode_sums(batch, num_episodes).items():
+                totals[key] = totals[key] + value if key in totals else value
+            if int((totals["done"] > 0).sum()) == num_episodes:
+                break
+    finally:
+        collector.shutdown()
+        env.clear_schedule()
+    if not bool((totals["done"] == 1).all()):
+        missing = int((totals["done"] != 1).sum())
+        raise RuntimeError(f"{missing} scheduled episode(s) did not finish exactly once")
+    alpha = env.reward_model.alpha
+    as_int = {k: totals[k].round().to(torch.int64).numpy() for k in _COUNTS}
+    return pd.DataFrame(
+        {
+            "episode": np.arange(num_episodes),
+            "return": totals["reward"].numpy(),
+            "loss_term": -alpha * totals["loss"].numpy(),
+            "cost_term": -totals["cost"].numpy(),
+            **as_int,
+            "accuracy": (totals["correct"] / totals["scored"].clamp(min=1)).numpy(),
+            "bytes_sent": totals["bytes_sent"].numpy(),
+        }
+    )
+
+
+_COUNTS = ("n_reuse_robot", "n_reuse_cloud", "robot_queries", "cloud_queries", "decisions")
+
+
+def _episode_sums(batch: Any, num_episodes: int) -> dict[str, torch.Tensor]:
+    """Sum one collected batch's accounting per scheduled episode (float64 per episode)."""
+    nxt = batch.get("next")
+    info = nxt.get("info")
+    # Frames outside the schedule have episode -1: shift by one and drop bin 0.
+    bins = info.get("episode").reshape(-1) + 1
+
+    def total(value: torch.Tensor) -> torch.Tensor:
+        # Per-batch sums in float32 (a batch is at most T decisions per slot), then float64.
+        sums = torch.zeros(num_episodes + 1).index_add_(0, bins, value.reshape(-1).to(torch.float32))
+        return sums[1:].to(torch.float64)
+
+    action = info.get("action")
+    scored = info.get("scored")
+    return {
+        "done": total(nxt.get("done")),
+        "reward": total(nxt.get("reward")),
+        "loss": total(info.get("loss")),
+        "cost": total(info.get("cost")),
+        "n_reuse_robot": total((action == 0) & scored),
+        "n_reuse_cloud": total((action == 1) & scored),
+        "robot_queries": total(info.get("robot_query")),
+        "cloud_queries": total(info.get("cloud_query")),
+        "decisions": total(torch.ones_like(action)),
+        "correct": total(info.get("correct")),
+        "scored": total(scored),
+        "bytes_sent": total(info.get("bytes_sent")),
+    }
 
 
 def evaluate_policy(env: Any, policy: Any, protocol: EvalProtocol, *, seed: int = 0) -> pd.DataFrame:
     """Play the protocol's episodes with a policy and return one row per episode.
 
     Args:
-        env: an offloading env on the split to evaluate (its first ``num_traces`` traces are used).
+        env: an offloading env on the split to evaluate (its first ``num_traces`` traces are used);
+            ``num_envs = protocol.episodes_per_trial`` plays a trial in one batched pass.
         policy: a tensordict module writing ``"action"``. If it has ``reseed(seed)``, it is
             reseeded per trial with a seed derived from ``(seed, trial)``.
         protocol: the episodes to play.
@@ -130,71 +224,17 @@ def evaluate_policy(env: Any, policy: Any, protocol: EvalProtocol, *, seed: int 
         )
     rows, fracs, budgets = protocol.trial_schedule(env.horizon)
     per_trial = protocol.episodes_per_trial
-    per_slot = -(-per_trial // env.num_envs)
-    frames = env.num_envs * per_slot * _max_decisions(env)
     parts = []
     for trial in range(protocol.trials):
         if hasattr(policy, "reseed"):
             policy.reseed(derive_seed(seed, "trial", trial))
-        env.set_schedule(rows, budgets)
-        collector = Collector(
-            env,
-            policy,
-            frames_per_batch=frames,
-            total_frames=frames,
-            exploration_type=ExplorationType.DETERMINISTIC,
-            auto_register_policy_transforms=False,
-            trust_policy=True,
-            # Everything is on the CPU; saying so spares the collector a device cast per step.
-            policy_device="cpu",
-            env_device="cpu",
-            storing_device="cpu",
-        )
-        try:
-            batch = next(iter(collector))
-        finally:
-            collector.shutdown()
-        parts.append(_episode_table(batch, per_trial, env.reward_model.alpha))
-        parts[-1]["trial"] = trial
-    env.clear_schedule()
+        part = play_schedule(env, policy, rows, budgets)
+        part["trial"] = trial
+        parts.append(part)
     table = pd.concat(parts, ignore_index=True)
-    table["trace_id"] = env.bank.trace_ids[rows].numpy()[table["episode"].to_numpy()]
-    table["budget_frac"] = fracs.numpy()[table["episode"].to_numpy()]
-    table["budget"] = budgets.numpy()[table["episode"].to_numpy()]
+    index = table["episode"].to_numpy()
+    table["trace_id"] = env.bank.trace_ids[rows].numpy()[index]
+    table["budget_frac"] = fracs.numpy()[index]
+    table["budget"] = budgets.numpy()[index]
     table["episode"] = table["trial"] * per_trial + table["episode"]
     return table[list(EPISODE_COLUMNS)]
-
-
-def _episode_table(batch: Any, num_episodes: int, alpha: float) -> pd.DataFrame:
-    """Sum a collected batch's accounting per scheduled episode."""
-    nxt = batch.get("next")
-    info = nxt.get("info")
-    episode = info.get("episode").reshape(-1)
-    keep = episode >= 0
-    ep = episode[keep]
-
-    def total(value: torch.Tensor) -> np.ndarray:
-        weights = value.reshape(-1)[keep].to(torch.float64)
-        return torch.bincount(ep, weights=weights, minlength=num_episodes).numpy()
-
-    finished = total(nxt.get("done"))
-    if not np.all(finished == 1):
-        missing = int((finished != 1).sum())
-        raise RuntimeError(f"{missing} scheduled episode(s) did not finish exactly once")
-    action = info.get("action")
-    scored = info.get("scored")
-    return pd.DataFrame(
-        {
-            "episode": np.arange(num_episodes),
-            "return": total(nxt.get("reward")),
-            "loss_term": -alpha * total(info.get("loss")),
-            "cost_term": -total(info.get("cost")),
-            "n_reuse_robot": total((action == 0) & scored).astype(np.int64),
-            "n_reuse_cloud": total((action == 1) & scored).astype(np.int64),
-            "robot_queries": total(info.get("robot_query")).astype(np.int64),
-            "cloud_queries": total(info.get("cloud_query")).astype(np.int64),
-            "accuracy": total(info.get("correct")) / np.maximum(total(scored), 1),
-            "decisions": total(torch.ones_like(episode)).astype(np.int64),
-            "bytes_sent": total(info.get("bytes_sent")),
-        }
-    )

@@ -40,7 +40,11 @@ def test_privileged_key_only_when_asked():
     assert "privileged" not in env.observation_spec.keys()
     env_p = _env(num_envs=2, privileged=True)
     td = env_p.reset()
-    assert td["privileged", "label"].shape == (2, env_p.horizon)
+    assert td["privileged", "budget"].shape == (2,)
+    trace = env_p.episode_trace(td["privileged", "row"])
+    assert torch.equal(trace["label"], env_p.bank.label[td["privileged", "row"]])
+    with pytest.raises(RuntimeError, match="privileged"):
+        env.episode_trace(torch.tensor([0]))
 
 
 def test_paper_dynamics_by_hand():
