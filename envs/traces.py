@@ -284,7 +284,7 @@ class TraceBank:
 
         def grid(column: str, dtype: torch.dtype) -> torch.Tensor:
             values = frame[column].to_numpy().reshape(len(ids), horizon)
-            return torch.as_tensor(np.ascontiguousarray(values)).to(dtype)
+            return torch.from_numpy(np.array(values, copy=True)).to(dtype)
 
         label = grid("label", torch.int64)
         num_classes = int(

@@ -97,7 +97,7 @@ def _print_summary(console, out_dir: Path, requested: set[str]) -> None:
     for (env_id, env_config), rows in table.groupby(["env_id", "env_config"], sort=False):
         title = env_id + (f" {env_config}" if env_config else "")
         view = Table(title=f"{title}  (score: 0 = all-robot, 1 = hindsight oracle, paired per episode)")
-        for name in ("policy", "seeds", "episodes", "mean return", "median return", "score", "cloud q/ep", "accuracy"):
+        for name in ("policy", "seeds", "episodes", "mean return", "median return", "score", "cloud queries/ep", "accuracy"):
             view.add_column(name, justify="left" if name == "policy" else "right")
         for row in rows.itertuples(index=False):
             label = row.algo if row.algo in requested else f"{row.algo} (reference)"
@@ -120,7 +120,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from .pipeline import run_grid, validate_cells
 
-    console = Console(stderr=False)
+    # Logs and CI have no terminal width; a fixed one keeps the table readable there.
+    console = Console(width=None if sys.stdout.isatty() else 120)
     grid = _build_grid(args)
     cells = validate_cells(grid.cells())
     out_dir = Path(grid.out)

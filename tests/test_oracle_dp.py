@@ -33,6 +33,8 @@ def _loss(loss_name: str, pred: int, conf: float, label: int, num_classes: int) 
 
 @dataclasses.dataclass(frozen=True)
 class Trace:
+    """One episode's trace as plain tuples."""
+
     label: tuple[int, ...]
     robot_pred: tuple[int, ...]
     robot_conf: tuple[float, ...]
@@ -42,6 +44,8 @@ class Trace:
 
 @dataclasses.dataclass(frozen=True)
 class State:
+    """The reference simulator's state: step, caches as (pred, conf) or None, budget, step flags."""
+
     t: int = 0
     robot: tuple[int, float] | None = None
     cloud: tuple[int, float] | None = None
@@ -220,7 +224,10 @@ def solve(
     )
 
 
-def _check_against_brute_force(traces, reward, num_classes, protocol, init) -> None:
+def _check_against_brute_force(
+    traces: list[Trace], reward: RewardModel, num_classes: int, protocol: str, init: bool
+) -> None:
+    """Value, replay and tie rule of every trace at budgets 0, 1, T // 2 and T + 2."""
     episodes, budgets = [], []
     for tr in traces:
         horizon = len(tr.label)
