@@ -188,6 +188,21 @@ def _cmd_traces_export(args: argparse.Namespace) -> int:
     return 0
 
 
+# -------------------------------------------------------------------------- report
+def _cmd_report(args: argparse.Namespace) -> int:
+    import shlex
+
+    from .report import write_report
+
+    # The command as the user could retype it, for the report's provenance block.
+    command = ["offbench", "report", args.results_dir]
+    command += ["--out", args.out] if args.out else []
+    command += ["--seed", str(args.seed)] if args.seed else []
+    out = write_report(args.results_dir, args.out, seed=args.seed, command=shlex.join(command))
+    print(f"wrote the report of {args.results_dir} to {out}/ (leaderboard.md, index.html, PNG figures)")
+    return 0
+
+
 # ---------------------------------------------------------------------------- main
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -227,6 +242,17 @@ def _parser() -> argparse.ArgumentParser:
     export.add_argument("--out", required=True, help="output .parquet file")
     export.add_argument("--env-opt", action="append", metavar="KEY=VALUE", help="env option")
     export.set_defaults(func=_cmd_traces_export)
+
+    report = sub.add_parser(
+        "report",
+        help="write the leaderboard (Markdown, HTML) and figures of a results directory",
+        description="Read every finished run under RESULTS_DIR and write leaderboard.md, index.html "
+        "(self-contained) and PNG figures. Failed runs are left out and listed.",
+    )
+    report.add_argument("results_dir", metavar="RESULTS_DIR", help="a results directory (offbench run --out)")
+    report.add_argument("--out", help="report directory (default: RESULTS_DIR/report)")
+    report.add_argument("--seed", type=int, default=0, help="seed of the bootstrap intervals (default: 0)")
+    report.set_defaults(func=_cmd_report)
     return parser
 
 

@@ -100,17 +100,26 @@ class CellOutcome:
     error: str | None = None
 
 
-def resolve_algo_config(entry: AlgoEntry, options: dict[str, Any]) -> dict[str, Any]:
-    """The algorithm's defaults with the user's options on top.
+def resolve_algo_config(entry: AlgoEntry, options: dict[str, Any], env_id: str | None = None) -> dict[str, Any]:
+    """The algorithm's config: defaults, then the env's defaults, the preset, the user's options.
 
     Raises:
-        ValueError: for an option the algorithm does not have (naming the ones it has).
+        ValueError: for an option the algorithm does not have (naming the ones it has) or an
+            unknown preset.
     """
-    unknown = sorted(set(options) - set(entry.defaults))
+    known = set(entry.defaults)
+    unknown = sorted(set(options) - known)
     if unknown:
-        known = ", ".join(sorted(entry.defaults)) or "none"
-        raise ValueError(f"{entry.id} has no option(s) {', '.join(unknown)} (its options: {known})")
-    return {**entry.defaults, **options}
+        names = ", ".join(sorted(known)) or "none"
+        raise ValueError(f"{entry.id} has no option(s) {', '.join(unknown)} (its options: {names})")
+    config = {**entry.defaults, **entry.env_defaults.get(env_id or "", {})}
+    preset = options.get("preset", config.get("preset"))
+    if preset is not None and entry.presets:
+        if preset not in entry.presets:
+            raise ValueError(f"{entry.id} has no preset {preset!r} (presets: {', '.join(sorted(entry.presets))})")
+        config.update(entry.presets[preset])
+    config.update(options)
+    return config
 
 
 def validate_cells(cells: Iterable[Cell]) -> list[Cell]:
@@ -126,7 +135,7 @@ def validate_cells(cells: Iterable[Cell]) -> list[Cell]:
     checked_envs: set[str] = set()
     for cell in cells:
         env_registry.get(cell.env_id)
-        resolve_algo_config(algo_registry.get(cell.algo), cell.algo_options)
+        resolve_algo_config(algo_registry.get(cell.algo), cell.algo_options, cell.env_id)
         key = cell.env_id + cell.env_config
         if key not in checked_envs:
             env = make_env(cell.env_id, num_envs=1, seed=cell.seed, split="test", **cell.env_options)
@@ -180,7 +189,7 @@ def run_cell(cell: Cell, out_dir: str | Path, *, resume: bool = True) -> CellOut
     run_dir.mkdir(parents=True, exist_ok=True)
     try:
         entry = algo_registry.get(cell.algo)
-        algo_config = resolve_algo_config(entry, cell.algo_options)
+        algo_config = resolve_algo_config(entry, cell.algo_options, cell.env_id)
         record["algo_config"] = algo_config
 
         def env_maker(*, split: str = "train", num_envs: int = 1, seed: int | None = None, **extra: Any):
@@ -211,6 +220,8 @@ def run_cell(cell: Cell, out_dir: str | Path, *, resume: bool = True) -> CellOut
             record["train"] = entry.train(ctx, policy, run_dir)
             timings["train_s"] = time.perf_counter() - tic
         tic = time.perf_counter()
+        if entry.wrap_env is not None:
+            env = entry.wrap_env(env, policy)
         episodes = evaluate_policy(env, policy, cell.protocol, seed=cell.seed)
         timings["eval_s"] = time.perf_counter() - tic
         episodes.insert(0, "seed", cell.seed)

@@ -70,6 +70,7 @@ class BuildContext:
             split ("train" or "val"); tuning must use "val", never "test".
         protocol: the evaluation protocol (an ``EvalProtocol``); tuning sweeps play its budget
             fractions on validation traces.
+        progress: whether training may show a progress bar.
     """
 
     env_id: str
@@ -78,6 +79,7 @@ class BuildContext:
     config: dict[str, Any]
     make_env: Callable[..., Any]
     protocol: Any = None
+    progress: bool = False
 
 
 @dataclass(frozen=True)
@@ -94,6 +96,10 @@ class AlgoEntry:
         stochastic: whether its actions are random (then it is reseeded per trial).
         privileged: whether it reads the ``"privileged"`` key (only the hindsight oracle may).
         defaults: default config values (overridable from the CLI and grid files).
+        env_defaults: per-env overrides of ``defaults`` (``{env_id: {key: value}}``).
+        presets: named sets of values selected by the config key ``preset``.
+        wrap_env: ``wrap_env(env, policy) -> env`` adds what the policy needs around the env it
+            acts in (e.g. recurrent-state primers); None for policies that need nothing.
     """
 
     id: str
@@ -103,6 +109,9 @@ class AlgoEntry:
     stochastic: bool = False
     privileged: bool = False
     defaults: dict[str, Any] = field(default_factory=dict)
+    env_defaults: dict[str, dict[str, Any]] = field(default_factory=dict)
+    presets: dict[str, dict[str, Any]] = field(default_factory=dict)
+    wrap_env: Callable[[Any, Any], Any] | None = None
 
     def __post_init__(self) -> None:
         if not _ALGO_ID.match(self.id):

@@ -1,0 +1,138 @@
+"""Double DQN on TorchRL's DQNLoss, with a target network, a replay buffer and masked epsilon-greedy.
+
+Reads top to bottom: make the Q-network from the env's specs, the exploration module (epsilon
+greedy that only ever picks valid actions), the collector, the replay buffer, the loss and its
+target-network updater, then one loop of collect -> extend the buffer -> gradient steps ->
+target update -> ``collector.update_policy_weights_()`` -> log. Masked actions get the lowest
+Q-value, so neither acting nor the double-DQN target ever chooses one.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import RandomSampler
+from torchrl.envs import RewardSum, TransformedEnv
+from torchrl.modules import EGreedyModule, QValueActor
+from torchrl.objectives import DQNLoss, SoftUpdate
+
+from ..registry import AlgoEntry, BuildContext
+from .common import TrainLog, finished_mean_return, frames_budget, load_algo_config, mlp, save_weights, train_env
+
+__all__ = ["QPolicy", "DQN", "train_dqn"]
+
+
+class QPolicy(TensorDictModuleBase):
+    """A masked Q-value actor over ``"observation"``: acts greedily on valid actions.
+
+    Args:
+        env: the env (sized from its specs).
+        hidden: widths of the hidden layers.
+    """
+
+    def __init__(self, env: Any, hidden: tuple[int, ...] = (128, 128)) -> None:
+        super().__init__()
+        n_obs = env.observation_spec["observation"].shape[-1]
+        net = mlp(n_obs, hidden, 4, activation=nn.ReLU)
+        nn.init.orthogonal_(net[-1].weight, gain=1.0)
+        self.qnet = QValueActor(
+            net,
+            in_keys=["observation"],
+            spec=env.action_spec_unbatched,
+            action_space="categorical",
+            action_mask_key="action_mask",
+        )
+        self.in_keys = self.qnet.in_keys
+        self.out_keys = self.qnet.out_keys
+
+    def forward(self, tensordict):
+        return self.qnet(tensordict)
+
+
+def build(ctx: BuildContext) -> QPolicy:
+    """The untrained Q-policy for a cell."""
+    return QPolicy(ctx.env, tuple(int(h) for h in ctx.config["hidden"]))
+
+
+def train_dqn(ctx: BuildContext, policy: QPolicy, run_dir: Path) -> dict[str, Any]:
+    """Train ``policy`` in place on the train split; writes train.csv and policy.pt."""
+    cfg = ctx.config
+    env = TransformedEnv(train_env(ctx, cfg), RewardSum())
+    total_frames = frames_budget(cfg)
+    frames_per_batch = int(cfg["num_envs"]) * int(cfg["rollout"])
+    explore = EGreedyModule(
+        env.action_spec_unbatched,
+        eps_init=cfg["eps_init"],
+        eps_end=cfg["eps_end"],
+        annealing_num_steps=int(cfg["eps_frames"]),
+        action_mask_key="action_mask",
+    )
+    collector = Collector(
+        env,
+        TensorDictSequential(policy.qnet, explore),
+        frames_per_batch=frames_per_batch,
+        total_frames=total_frames,
+        init_random_frames=int(cfg["init_random_frames"]),
+        auto_register_policy_transforms=False,
+        policy_device="cpu",
+        env_device="cpu",
+        storing_device="cpu",
+    )
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(int(cfg["buffer_size"])),
+        sampler=RandomSampler(),
+        batch_size=int(cfg["batch_size"]),
+    )
+    loss = DQNLoss(policy.qnet, delay_value=True, double_dqn=True, loss_function="smooth_l1", action_space=env.action_spec_unbatched)
+    loss.make_value_estimator(gamma=cfg["gamma"])
+    target = SoftUpdate(loss, tau=cfg["target_tau"])
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg["lr"])
+    log = TrainLog(run_dir, total_frames, progress=ctx.progress)
+    time_limit = cfg.get("time_limit")
+    frames = 0
+    updates_per_batch = max(1, int(frames_per_batch * cfg["updates_per_frame"]))
+    value = torch.tensor(0.0)
+    try:
+        for batch in collector:
+            frames += batch.numel()
+            mean_return = finished_mean_return(batch)
+            batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg["reward_scale"])
+            buffer.extend(batch.reshape(-1).select("observation", "action_mask", "action", "next"))
+            explore.step(batch.numel())
+            if frames >= int(cfg["init_random_frames"]):
+                for _ in range(updates_per_batch):
+                    terms = loss(buffer.sample())
+                    value = terms["loss"]
+                    optimizer.zero_grad()
+                    value.backward()
+                    nn.utils.clip_grad_norm_(loss.parameters(), cfg["max_grad_norm"])
+                    optimizer.step()
+                    target.step()
+            collector.update_policy_weights_()
+            log.log(frames, mean_return, loss=float(value), epsilon=float(explore.eps))
+            if time_limit is not None and log.elapsed >= float(time_limit):
+                break
+    finally:
+        collector.shutdown()
+        summary = log.close()
+    save_weights(policy, run_dir, {"algo": "dqn", "config": dict(cfg)})
+    return summary
+
+
+_DEFAULTS, _ENV_DEFAULTS, _PRESETS = load_algo_config("dqn")
+
+DQN = AlgoEntry(
+    id="dqn",
+    description="double DQN with a target network, replay buffer and masked epsilon-greedy",
+    build=build,
+    train=train_dqn,
+    defaults=_DEFAULTS,
+    env_defaults=_ENV_DEFAULTS,
+    presets=_PRESETS,
+)

@@ -1,0 +1,597 @@
+"""Leaderboard statistics after rliable's recommendations, on numpy and scipy only.
+
+The unit of analysis is the *run*: one (env, policy, seed) cell, scored by the mean normalised
+score over its evaluation episodes. Envs are the *strata* (rliable's tasks). Point estimates are
+interquartile means, means and medians over the runs of every stratum pooled together; intervals
+come from a stratified bootstrap: runs are resampled with replacement within each stratum,
+independently of the others, the statistic is recomputed on every resample, and the interval is the
+percentile interval of those values (rliable's default method).
+
+rliable itself is not a dependency: it does not install next to pandas 3. Everything here is
+vectorised over bootstrap resamples, and every random function takes a ``seed`` (an int, or a
+:class:`numpy.random.Generator` to draw from), so the same seed gives the same numbers.
+
+The interquartile mean uses fractional trimming: it is the mean of the empirical distribution
+restricted to its 25th-75th percentile range. It equals ``scipy.stats.trim_mean(x, 0.25)`` (what
+rliable computes) when the number of values is a multiple of 4, and unlike ``trim_mean`` it does
+not fall back to the plain mean for fewer than 4 runs, which a 3-seed benchmark would otherwise
+always hit.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+__all__ = [
+    "Interval",
+    "AGGREGATES",
+    "interquartile_mean",
+    "bootstrap_samples",
+    "percentile_interval",
+    "interval_estimate",
+    "aggregate_estimates",
+    "run_scores",
+    "aggregate_table",
+    "probability_of_improvement",
+    "probability_of_improvement_interval",
+    "improvement_matrix",
+    "performance_profile",
+    "performance_profiles",
+    "derive_rng",
+]
+
+#: Bootstrap resamples when the caller does not say (rliable's examples use 2,000 and up).
+DEFAULT_REPS = 2000
+#: Resampled values held in memory at once; larger bootstraps run in chunks of resamples.
+_CHUNK_ELEMENTS = 4_000_000
+
+SeedLike = int | np.random.Generator
+Statistic = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A point estimate with a confidence interval.
+
+    Attributes:
+        point: the statistic on the data.
+        low: lower end of the interval.
+        high: upper end of the interval.
+    """
+
+    point: float
+    low: float
+    high: float
+
+    @property
+    def width(self) -> float:
+        """``high - low``."""
+        return self.high - self.low
+
+
+# --------------------------------------------------------------------------- helpers
+def derive_rng(seed: SeedLike, *names: object) -> np.random.Generator:
+    """A generator for one named computation, derived from ``seed``.
+
+    With an int seed, the stream depends only on ``(seed, *names)``, so adding a policy to a
+    results directory does not change the intervals of the others. A Generator is used as is.
+
+    Args:
+        seed: an int seed or a Generator.
+        *names: what the numbers are for (env, policy, ...); hashed with CRC-32, which is stable
+            across processes (unlike ``hash``).
+
+    Returns:
+        A numpy Generator.
+    """
+    if isinstance(seed, np.random.Generator):
+        return seed
+    keys = [zlib.crc32(str(name).encode()) for name in names]
+    return np.random.default_rng([int(seed), *keys])
+
+
+def _as_strata(values: np.ndarray | Sequence) -> list[np.ndarray]:
+    """Strata as a list of 1-D float arrays.
+
+    A 1-D array is one stratum; a 2-D array is rliable's ``runs x tasks`` matrix (one stratum per
+    column); a sequence of 1-D arrays is ragged strata (different numbers of runs per env).
+    """
+    if isinstance(values, (list, tuple)) and len(values) and not np.isscalar(values[0]):
+        strata = [np.asarray(s, dtype=float).reshape(-1) for s in values]
+    else:
+        array = np.asarray(values, dtype=float)
+        if array.ndim == 1:
+            strata = [array]
+        elif array.ndim == 2:
+            strata = [array[:, j] for j in range(array.shape[1])]
+        else:
+            raise ValueError(f"scores must be 1-D or 2-D (runs x strata), got shape {array.shape}")
+    if not strata or any(s.size == 0 for s in strata):
+        raise ValueError("every stratum needs at least one value")
+    if any(not np.isfinite(s).all() for s in strata):
+        raise ValueError("scores must be finite (drop NaN runs before computing statistics)")
+    return strata
+
+
+def _chunks(reps: int, width: int) -> list[int]:
+    """Resamples per chunk so a chunk holds at most about ``_CHUNK_ELEMENTS`` values."""
+    size = max(1, _CHUNK_ELEMENTS // max(1, width))
+    return [min(size, reps - start) for start in range(0, reps, size)]
+
+
+def _resample(values: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
+    """``reps`` resamples with replacement of a 1-D array, as rows of a ``(reps, n)`` array."""
+    return values[rng.integers(0, values.size, size=(reps, values.size))]
+
+
+# -------------------------------------------------------------------- point estimates
+def _iqm_weights(n: int) -> np.ndarray:
+    """Weight of each sorted value in the interquartile mean of ``n`` values (they sum to 1)."""
+    edges = np.arange(n + 1) / n
+    # Each sorted value holds probability mass [i/n, (i+1)/n); keep its overlap with [1/4, 3/4].
+    overlap = np.clip(np.minimum(edges[1:], 0.75) - np.maximum(edges[:-1], 0.25), 0.0, None)
+    return overlap / 0.5
+
+
+def _iqm_last_axis(values: np.ndarray) -> np.ndarray:
+    return np.sort(values, axis=-1) @ _iqm_weights(values.shape[-1])
+
+
+def interquartile_mean(values: np.ndarray | Sequence[float], axis: int | None = None) -> np.ndarray | float:
+    """The interquartile mean: the mean of the middle 50% of the values.
+
+    Values are trimmed fractionally (a value straddling a quartile counts for the part inside),
+    so IQM([1..8]) = mean(3, 4, 5, 6) = 4.5 and IQM([1, 2, 10]) = (1 + 4*2 + 10) / 6.
+
+    Args:
+        values: finite numbers.
+        axis: axis to reduce; ``None`` pools every value (rliable's aggregate IQM).
+
+    Returns:
+        A float for ``axis=None``, else an array without that axis.
+
+    Raises:
+        ValueError: for no values or non-finite values.
+    """
+    array = np.asarray(values, dtype=float)
+    if axis is None:
+        array = array.reshape(-1)
+        axis = 0
+    if array.shape[axis] == 0:
+        raise ValueError("the interquartile mean of no values is undefined")
+    if not np.isfinite(array).all():
+        raise ValueError("the interquartile mean needs finite values")
+    result = _iqm_last_axis(np.moveaxis(array, axis, -1))
+    return float(result) if np.ndim(result) == 0 else result
+
+
+#: Aggregate statistics over pooled runs, each mapping ``(..., n)`` to ``(...)``.
+AGGREGATES: dict[str, Statistic] = {
+    "iqm": _iqm_last_axis,
+    "mean": lambda x: np.mean(x, axis=-1),
+    "median": lambda x: np.median(x, axis=-1),
+}
+
+
+# --------------------------------------------------------------- stratified bootstrap
+def bootstrap_samples(
+    strata: np.ndarray | Sequence,
+    statistic: Statistic,
+    *,
+    reps: int = DEFAULT_REPS,
+    seed: SeedLike = 0,
+) -> np.ndarray:
+    """The statistic on ``reps`` stratified bootstrap resamples.
+
+    Every resample draws, within each stratum, as many values as it has, with replacement, and
+    joins the strata side by side (stratum order kept), so the statistic sees ``(k, N)`` arrays of
+    ``k`` resamples of all ``N`` values.
+
+    Args:
+        strata: a 1-D array (one stratum), a ``runs x strata`` matrix, or a list of 1-D arrays.
+        statistic: maps a ``(k, N)`` array to ``(k,)`` or ``(k, ...)``, row by row.
+        reps: number of resamples.
+        seed: int seed or Generator.
+
+    Returns:
+        The statistic of each resample, shape ``(reps, ...)``.
+    """
+    groups = _as_strata(strata)
+    if reps < 1:
+        raise ValueError(f"reps must be >= 1, got {reps}")
+    rng = derive_rng(seed, "bootstrap")
+    width = sum(g.size for g in groups)
+    parts = []
+    for size in _chunks(reps, width):
+        resample = np.concatenate([_resample(g, size, rng) for g in groups], axis=1)
+        parts.append(np.asarray(statistic(resample)))
+    return np.concatenate(parts, axis=0)
+
+
+def percentile_interval(samples: np.ndarray, confidence: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+    """The percentile interval of bootstrap samples along their first axis.
+
+    Args:
+        samples: ``(reps, ...)`` bootstrap values.
+        confidence: coverage in (0, 1).
+
+    Returns:
+        ``(low, high)``, each shaped like one sample.
+    """
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    tail = (1.0 - confidence) / 2.0
+    low, high = np.quantile(samples, [tail, 1.0 - tail], axis=0)
+    return low, high
+
+
+def interval_estimate(
+    strata: np.ndarray | Sequence,
+    statistic: Statistic,
+    *,
+    reps: int = DEFAULT_REPS,
+    confidence: float = 0.95,
+    seed: SeedLike = 0,
+) -> Interval:
+    """A scalar statistic with its stratified bootstrap percentile interval.
+
+    Args:
+        strata: see :func:`bootstrap_samples`.
+        statistic: maps a ``(k, N)`` array to ``(k,)`` (e.g. a value of :data:`AGGREGATES`).
+        reps: bootstrap resamples.
+        confidence: interval coverage.
+        seed: int seed or Generator.
+
+    Returns:
+        The point estimate on the data and the interval.
+    """
+    groups = _as_strata(strata)
+    point = float(np.asarray(statistic(np.concatenate(groups)[None, :]))[0])
+    samples = bootstrap_samples(groups, statistic, reps=reps, seed=seed)
+    low, high = percentile_interval(samples, confidence)
+    # Rounding in the quantiles can put a zero-width interval a hair off its point.
+    return Interval(point, float(min(low, point)), float(max(high, point)))
+
+
+def aggregate_estimates(
+    scores: np.ndarray | Sequence,
+    *,
+    metrics: Sequence[str] = ("iqm", "mean", "median"),
+    reps: int = DEFAULT_REPS,
+    confidence: float = 0.95,
+    seed: SeedLike = 0,
+) -> dict[str, Interval]:
+    """IQM, mean and median of per-run scores, each with a stratified bootstrap interval.
+
+    Args:
+        scores: per-run scores: a 1-D array (one env), a ``runs x envs`` matrix, or a list of
+            1-D arrays (ragged: envs with different numbers of runs).
+        metrics: names from :data:`AGGREGATES`.
+        reps: bootstrap resamples.
+        confidence: interval coverage.
+        seed: int seed or Generator; each metric draws its own stream from it.
+
+    Returns:
+        ``{metric: Interval}``.
+    """
+    unknown = sorted(set(metrics) - set(AGGREGATES))
+    if unknown:
+        raise ValueError(f"unknown metric(s) {', '.join(unknown)}; known: {', '.join(AGGREGATES)}")
+    strata = _as_strata(scores)
+    return {
+        name: interval_estimate(
+            strata, AGGREGATES[name], reps=reps, confidence=confidence, seed=derive_rng(seed, name)
+        )
+        for name in metrics
+    }
+
+
+# ----------------------------------------------------------------------- tidy frames
+def run_scores(
+    episodes: pd.DataFrame,
+    *,
+    value: str = "score",
+    run: str = "run_id",
+    keep: Sequence[str] = ("env", "algo", "seed"),
+) -> pd.DataFrame:
+    """One row per run: the mean of ``value`` over the run's episodes.
+
+    Episodes whose value is NaN (a normalised score with a zero denominator) are left out of their
+    run's mean; a run with no finite value at all is dropped.
+
+    Args:
+        episodes: a tidy episodes table.
+        value: the column to average.
+        run: the column naming the run.
+        keep: columns constant within a run to carry along (those present are kept).
+
+    Returns:
+        Columns ``run``, the ``keep`` columns present, ``value`` and ``episodes`` (scored count).
+    """
+    if run not in episodes or value not in episodes:
+        raise ValueError(f"run_scores needs columns {run!r} and {value!r}")
+    keys = [run, *[k for k in keep if k in episodes and k != run]]
+    finite = episodes[np.isfinite(episodes[value].to_numpy(dtype=float))]
+    grouped = finite.groupby(keys, sort=True, dropna=False)[value]
+    table = grouped.agg(["mean", "size"]).reset_index()
+    return table.rename(columns={"mean": value, "size": "episodes"})
+
+
+def _strata_of(runs: pd.DataFrame, stratum: str, value: str) -> list[np.ndarray]:
+    return [g[value].to_numpy(dtype=float) for _, g in runs.groupby(stratum, sort=True)]
+
+
+def aggregate_table(
+    runs: pd.DataFrame,
+    *,
+    by: str = "algo",
+    stratum: str = "env",
+    value: str = "score",
+    reps: int = DEFAULT_REPS,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """IQM, mean and median with intervals per group (policy), stratified by env.
+
+    Args:
+        runs: one row per run (see :func:`run_scores`).
+        by: the column of groups to compare.
+        stratum: the column of strata (resampling happens within each).
+        value: the per-run score column.
+        reps: bootstrap resamples.
+        confidence: interval coverage.
+        seed: int seed; each group's stream derives from ``(seed, group)``.
+
+    Returns:
+        One row per group: ``by``, ``runs``, ``strata``, and ``iqm``, ``iqm_low``, ``iqm_high``,
+        and the same for ``mean`` and ``median``.
+    """
+    rows = []
+    for group, frame in runs.groupby(by, sort=True):
+        estimates = aggregate_estimates(
+            _strata_of(frame, stratum, value), reps=reps, confidence=confidence, seed=derive_rng(seed, by, group)
+        )
+        row = {by: group, "runs": len(frame), "strata": frame[stratum].nunique()}
+        for name, est in estimates.items():
+            row.update({name: est.point, f"{name}_low": est.low, f"{name}_high": est.high})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+# ---------------------------------------------------------- probability of improvement
+def _poi_one(x: np.ndarray, y: np.ndarray, paired: bool) -> np.ndarray:
+    """P(X > Y) within one stratum for ``(k, n)`` and ``(k, m)`` resamples, ties counting 1/2."""
+    if paired:
+        wins = (x > y).astype(float) + 0.5 * (x == y)
+        return wins.mean(axis=-1)
+    wins = (x[:, :, None] > y[:, None, :]).astype(float) + 0.5 * (x[:, :, None] == y[:, None, :])
+    return wins.mean(axis=(-2, -1))
+
+
+def _check_pairs(xs: list[np.ndarray], ys: list[np.ndarray], paired: bool) -> None:
+    if len(xs) != len(ys):
+        raise ValueError(f"X has {len(xs)} strata and Y has {len(ys)}; they must match")
+    if paired and any(a.size != b.size for a, b in zip(xs, ys)):
+        raise ValueError("paired comparison needs as many runs of X as of Y in every stratum")
+
+
+def probability_of_improvement(
+    x: np.ndarray | Sequence, y: np.ndarray | Sequence, *, paired: bool = False
+) -> float:
+    """P(X > Y): the chance a run of X scores higher than a run of Y, averaged over strata.
+
+    Unpaired (rliable's definition), within a stratum it is the Mann-Whitney U statistic over
+    ``n * m``: the fraction of all (x_i, y_j) pairs with x_i > y_j, ties counting one half. Paired
+    compares run i of X with run i of Y only. Either way ``P(X > Y) + P(Y > X) = 1``.
+
+    Args:
+        x: X's per-run scores (1-D, a ``runs x strata`` matrix, or a list of 1-D arrays).
+        y: Y's, in the same strata order.
+        paired: compare runs position by position (needs equal run counts).
+
+    Returns:
+        A probability in [0, 1].
+    """
+    xs, ys = _as_strata(x), _as_strata(y)
+    _check_pairs(xs, ys, paired)
+    return float(np.mean([_poi_one(a[None, :], b[None, :], paired)[0] for a, b in zip(xs, ys)]))
+
+
+def _poi_samples(xs: list[np.ndarray], ys: list[np.ndarray], paired: bool, reps: int,
+                 rng: np.random.Generator) -> np.ndarray:
+    """P(X > Y) on ``reps`` resamples: X's and Y's runs resampled independently per stratum
+    (jointly, as pairs, when ``paired``)."""
+    totals = np.zeros(reps)
+    for a, b in zip(xs, ys):
+        width = a.size * (1 if paired else b.size)
+        start = 0
+        for size in _chunks(reps, width):
+            if paired:
+                index = rng.integers(0, a.size, size=(size, a.size))
+                totals[start:start + size] += _poi_one(a[index], b[index], True)
+            else:
+                totals[start:start + size] += _poi_one(_resample(a, size, rng), _resample(b, size, rng), False)
+            start += size
+    return totals / len(xs)
+
+
+def probability_of_improvement_interval(
+    x: np.ndarray | Sequence,
+    y: np.ndarray | Sequence,
+    *,
+    paired: bool = False,
+    reps: int = DEFAULT_REPS,
+    confidence: float = 0.95,
+    seed: SeedLike = 0,
+) -> Interval:
+    """P(X > Y) (see :func:`probability_of_improvement`) with a stratified bootstrap interval.
+
+    Args:
+        x: X's per-run scores.
+        y: Y's per-run scores, in the same strata order.
+        paired: resample (x_i, y_i) pairs together instead of X's and Y's runs independently.
+        reps: bootstrap resamples.
+        confidence: interval coverage.
+        seed: int seed or Generator.
+
+    Returns:
+        The probability and its interval.
+    """
+    xs, ys = _as_strata(x), _as_strata(y)
+    _check_pairs(xs, ys, paired)
+    point = probability_of_improvement(xs, ys, paired=paired)
+    samples = _poi_samples(xs, ys, paired, reps, derive_rng(seed, "poi"))
+    low, high = percentile_interval(samples, confidence)
+    return Interval(point, float(min(low, point)), float(max(high, point)))
+
+
+def improvement_matrix(
+    runs: pd.DataFrame,
+    *,
+    by: str = "algo",
+    stratum: str = "env",
+    value: str = "score",
+    order: Sequence[str] | None = None,
+    paired: bool = False,
+    reps: int = DEFAULT_REPS,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """P(X > Y) with intervals for every ordered pair of groups (policies).
+
+    Only strata where both groups have runs count for a pair. When ``paired``, runs are matched
+    by their order within each stratum (sort ``runs`` by seed first).
+
+    Args:
+        runs: one row per run.
+        by: the column of groups.
+        stratum: the column of strata.
+        value: the per-run score column.
+        order: groups to compare, in this order (default: sorted).
+        paired: see :func:`probability_of_improvement`.
+        reps: bootstrap resamples.
+        confidence: interval coverage.
+        seed: int seed; each pair's stream derives from ``(seed, x, y)``.
+
+    Returns:
+        Long form: ``x``, ``y``, ``point``, ``low``, ``high``, ``strata`` (X != Y only).
+    """
+    groups = list(order) if order is not None else sorted(runs[by].unique())
+    per_group = {g: dict(tuple(runs[runs[by] == g].groupby(stratum, sort=True))) for g in groups}
+    rows = []
+    for gx in groups:
+        for gy in groups:
+            if gx == gy:
+                continue
+            shared = sorted(set(per_group[gx]) & set(per_group[gy]))
+            if not shared:
+                continue
+            xs = [per_group[gx][s][value].to_numpy(dtype=float) for s in shared]
+            ys = [per_group[gy][s][value].to_numpy(dtype=float) for s in shared]
+            est = probability_of_improvement_interval(
+                xs, ys, paired=paired, reps=reps, confidence=confidence, seed=derive_rng(seed, gx, gy)
+            )
+            rows.append({"x": gx, "y": gy, "point": est.point, "low": est.low, "high": est.high,
+                         "strata": len(shared)})
+    return pd.DataFrame(rows, columns=["x", "y", "point", "low", "high", "strata"])
+
+
+# ------------------------------------------------------------------ performance profiles
+def _fractions_above(strata: Sequence, taus: np.ndarray) -> list[np.ndarray]:
+    """Per stratum, a ``(runs, taus)`` array: the fraction of each run's values above each tau."""
+    if not len(strata):
+        raise ValueError("a performance profile needs at least one stratum")
+    out = []
+    for stratum in strata:
+        runs = [np.atleast_1d(np.asarray(r, dtype=float)) for r in stratum]
+        if not runs or any(r.size == 0 for r in runs):
+            raise ValueError("every stratum and every run of a profile needs at least one value")
+        if any(not np.isfinite(r).all() for r in runs):
+            raise ValueError("profile values must be finite")
+        out.append(np.stack([(r[:, None] > taus[None, :]).mean(axis=0) for r in runs]))
+    return out
+
+
+def performance_profile(
+    strata: Sequence,
+    taus: np.ndarray | Sequence[float],
+    *,
+    reps: int = DEFAULT_REPS,
+    confidence: float = 0.95,
+    seed: SeedLike = 0,
+) -> pd.DataFrame:
+    """The fraction of scores above each threshold tau, with stratified bootstrap bands.
+
+    A stratum is a sequence of runs; a run is either one number (its score: a *run-score*
+    profile, the fraction of runs above tau) or an array of its episodes' scores (an
+    *episode-score* profile: each run counts the fraction of its episodes above tau). Runs are
+    resampled within each stratum, and strata are averaged with equal weight, as rliable does.
+
+    Args:
+        strata: e.g. ``[[0.2, 0.5, 0.9]]`` (one env, three runs) or ``[[ep_scores_seed0, ...]]``.
+        taus: thresholds.
+        reps: bootstrap resamples.
+        confidence: band coverage.
+        seed: int seed or Generator.
+
+    Returns:
+        One row per tau: ``tau``, ``point``, ``low``, ``high``.
+    """
+    taus = np.asarray(taus, dtype=float).reshape(-1)
+    fractions = _fractions_above(strata, taus)
+    point = np.mean([f.mean(axis=0) for f in fractions], axis=0)
+    rng = derive_rng(seed, "profile")
+    samples = np.zeros((reps, taus.size))
+    for f in fractions:
+        index = rng.integers(0, f.shape[0], size=(reps, f.shape[0]))
+        samples += f[index].mean(axis=1)
+    low, high = percentile_interval(samples / len(fractions), confidence)
+    return pd.DataFrame({"tau": taus, "point": point, "low": np.minimum(low, point), "high": np.maximum(high, point)})
+
+
+def performance_profiles(
+    episodes: pd.DataFrame,
+    taus: np.ndarray | Sequence[float],
+    *,
+    by: str = "algo",
+    stratum: str = "env",
+    run: str = "run_id",
+    value: str = "score",
+    reps: int = DEFAULT_REPS,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """Episode-score performance profiles per group from a tidy episodes table.
+
+    NaN values (unscored episodes) are left out.
+
+    Args:
+        episodes: one row per episode.
+        taus: thresholds.
+        by: the column of groups (one profile each).
+        stratum: the column of strata.
+        run: the column naming runs (the resampled unit).
+        value: the episode score column.
+        reps: bootstrap resamples.
+        confidence: band coverage.
+        seed: int seed; each group's stream derives from ``(seed, group)``.
+
+    Returns:
+        Long form: ``by``, ``tau``, ``point``, ``low``, ``high``.
+    """
+    finite = episodes[np.isfinite(episodes[value].to_numpy(dtype=float))]
+    parts = []
+    for group, frame in finite.groupby(by, sort=True):
+        strata = [
+            [r[value].to_numpy(dtype=float) for _, r in s.groupby(run, sort=True)]
+            for _, s in frame.groupby(stratum, sort=True)
+        ]
+        profile = performance_profile(strata, taus, reps=reps, confidence=confidence, seed=derive_rng(seed, by, group))
+        profile.insert(0, by, group)
+        parts.append(profile)
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=[by, "tau", "point", "low", "high"])
