@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import math
-import sys
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -155,16 +154,10 @@ class TrainLog:
 
     def __post_init__(self) -> None:
         if self.progress:
-            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-            from rich.console import Console
+            from tqdm.auto import tqdm
 
-            self._bar = Progress(
-                TextColumn("training"), BarColumn(), TextColumn("{task.completed:,}/{task.total:,} frames"),
-                TextColumn("{task.fields[info]}"), TimeElapsedColumn(),
-                console=Console(file=sys.stderr), transient=True,
-            )
-            self._task = self._bar.add_task("train", total=self.total_frames, info="")
-            self._bar.start()
+            # tqdm writes to stderr, beside (not inside) the CLI's own live display of cells.
+            self._bar = tqdm(total=self.total_frames, unit="frame", unit_scale=True, desc="training", leave=False)
 
     @property
     def elapsed(self) -> float:
@@ -177,13 +170,13 @@ class TrainLog:
         row.update({k: float(v) for k, v in losses.items()})
         self.rows.append(row)
         if self._bar is not None:
-            fps = frames / max(self.elapsed, 1e-9)
-            self._bar.update(self._task, completed=frames, info=f"{fps:,.0f} fps  return {mean_return:8.1f}")
+            self._bar.update(frames - self._bar.n)
+            self._bar.set_postfix_str(f"return {mean_return:.1f}")
 
     def close(self) -> dict[str, Any]:
         """Write ``train.csv`` and return a summary for run.json."""
         if self._bar is not None:
-            self._bar.stop()
+            self._bar.close()
         path = Path(self.run_dir) / TRAIN_FILE
         tmp = path.with_name(f".{path.name}.tmp")
         names = list(dict.fromkeys(k for row in self.rows for k in row))

@@ -115,7 +115,7 @@ def train_dqn(ctx: BuildContext, policy: QPolicy, run_dir: Path) -> dict[str, An
                     optimizer.step()
                     target.step()
             collector.update_policy_weights_()
-            log.log(frames, mean_return, loss=float(value), epsilon=float(explore.eps))
+            log.log(frames, mean_return, loss=value.item(), epsilon=float(explore.eps))
             if time_limit is not None and log.elapsed >= float(time_limit):
                 break
     finally:

@@ -53,9 +53,9 @@ def _parse_list(text: str | None, kind: type, what: str) -> list | None:
 # ----------------------------------------------------------------------------- run
 def _build_grid(args: argparse.Namespace):
     from .evaluation import EvalProtocol
-    from .grid import Grid, load_grid
+    from .grid import QUICK_TRAIN, Grid, load_grid
 
-    grid = load_grid(args.grid) if args.grid else Grid(seeds=[0, 1, 2])
+    grid = load_grid(args.grid) if args.grid else Grid(seeds=[0, 1, 2], train=dict(QUICK_TRAIN))
     if args.env:
         grid.envs = _parse_list(args.env, str, "--env")
     if args.algo:
@@ -77,6 +77,14 @@ def _build_grid(args: argparse.Namespace):
         protocol["num_traces"] = args.num_traces
     if protocol:
         grid.protocol = EvalProtocol.from_config(grid.protocol.to_dict(), **protocol)
+    if args.frames is not None:
+        if args.frames < 1:
+            raise _BadInput("--frames must be >= 1")
+        grid.train["frames"] = args.frames
+    if args.time_limit is not None:
+        if args.time_limit <= 0:
+            raise _BadInput("--time-limit must be > 0 seconds")
+        grid.train["time_limit"] = args.time_limit
     grid.env_options.update(_parse_options(args.env_opt, "--env-opt"))
     for key, value in _parse_options(args.algo_opt, "--algo-opt").items():
         if "." not in key:
@@ -119,6 +127,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from .pipeline import run_grid, validate_cells
+    from .registry import algo_registry
 
     # Logs and CI have no terminal width; a fixed one keeps the table readable there.
     console = Console(width=None if sys.stdout.isatty() else 120)
@@ -129,6 +138,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
         f"offbench: {len(cells)} cells ({len(grid.envs)} env(s) x {len(grid.algo_ids())} policies x "
         f"{len(grid.seeds)} seed(s), plus references) -> {out_dir}"
     )
+    learners = [a for a in grid.algo_ids() if algo_registry.get(a).learns]
+    if learners and grid.train:
+        budget = ", ".join(f"{k}={v}" for k, v in sorted(grid.train.items()))
+        console.print(f"learning algorithms ({', '.join(learners)}) train with {budget}")
+        if not args.grid and args.frames is None and args.time_limit is None:
+            console.print(
+                "  (a quick budget; for the full one run: offbench run benchmarks/grids/full.toml)"
+            )
+    progress_bars = grid.workers == 1 and not args.quiet
     started = time.perf_counter()
     failures = []
     with Progress(
@@ -149,7 +167,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     + (f": {outcome.error}" if outcome.error else "")
                 )
 
-        run_grid(cells, out_dir, workers=grid.workers, resume=not args.no_resume, on_done=on_done)
+        run_grid(
+            cells, out_dir, workers=grid.workers, resume=not args.no_resume, on_done=on_done,
+            progress=progress_bars,
+        )
     console.print(f"finished in {time.perf_counter() - started:.1f} s; results in {out_dir}/")
     try:
         _print_summary(console, out_dir, set(grid.algo_ids()))
@@ -159,6 +180,30 @@ def _cmd_run(args: argparse.Namespace) -> int:
         console.print(f"{len(failures)} cell(s) failed; see run.json in their run directories")
         return 1
     return 0
+
+
+# ------------------------------------------------------------------------ evaluate
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    import pandas as pd
+
+    from .pipeline import reevaluate
+
+    new, stored = reevaluate(args.run_dir)
+    columns = [c for c in stored.columns if c in new.columns]
+    same = len(new) == len(stored)
+    if same:
+        try:
+            pd.testing.assert_frame_equal(
+                new[columns].reset_index(drop=True), stored[columns].reset_index(drop=True), check_exact=True
+            )
+        except AssertionError:
+            same = False
+    print(
+        f"{args.run_dir}: {len(new)} episodes, mean return {new['return'].mean():.2f} "
+        f"(stored {stored['return'].mean():.2f}): "
+        + ("identical to the stored episodes table" if same else "DIFFERS from the stored episodes table")
+    )
+    return 0 if same else 1
 
 
 # ---------------------------------------------------------------------------- list
@@ -225,11 +270,22 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--budget-fracs", help="evaluation budget fractions, each in (0, 1]")
     run.add_argument("--trials", type=int, help="trials per (trace, budget) (default: 4)")
     run.add_argument("--num-traces", type=int, help="test traces (default: 100)")
+    run.add_argument("--frames", type=int, help="training frames of every learning algorithm")
+    run.add_argument("--time-limit", type=float, help="training seconds of every learning algorithm (at most)")
     run.add_argument("--env-opt", action="append", metavar="KEY=VALUE", help="env option, e.g. reward=paper-text")
     run.add_argument("--algo-opt", action="append", metavar="ALGO.KEY=VALUE", help="algorithm option, e.g. threshold.step=0.1")
     run.add_argument("--no-resume", action="store_true", help="rerun cells that already finished")
     run.add_argument("--quiet", action="store_true", help="no progress bar or per-cell lines")
     run.set_defaults(func=_cmd_run)
+
+    evaluate = sub.add_parser(
+        "evaluate",
+        help="re-evaluate a finished run from its saved config and weights",
+        description="Rebuild a run's policy (loading policy.pt for learned ones), play the evaluation "
+        "protocol again and compare with the stored episodes table (exit 1 if they differ).",
+    )
+    evaluate.add_argument("run_dir")
+    evaluate.set_defaults(func=_cmd_evaluate)
 
     lst = sub.add_parser("list", help="list registered envs and algorithms")
     lst.set_defaults(func=_cmd_list)

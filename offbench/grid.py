@@ -18,6 +18,10 @@ A grid file looks like ``benchmarks/grids/default.toml``::
 
     [algo_options.threshold]      # optional; per algorithm
     step = 0.05
+
+    [train]                       # optional; training budget of every learning algorithm
+    frames = 400_000              # (per-algorithm algo_options override it)
+    time_limit = 25               # seconds
 """
 
 from __future__ import annotations
@@ -32,11 +36,14 @@ from .pipeline import Cell
 from .registry import algo_registry, env_registry
 from .scores import REFERENCE_ALGOS
 
-__all__ = ["Grid", "load_grid", "DEFAULT_ENVS", "GridError"]
+__all__ = ["Grid", "load_grid", "DEFAULT_ENVS", "GridError", "QUICK_TRAIN"]
 
 #: The default benchmark's scenarios.
 DEFAULT_ENVS = ("Faces-v0", "Faces-Staged-v0")
-_KEYS = {"envs", "algos", "seeds", "out", "workers", "protocol", "env_options", "algo_options"}
+_KEYS = {"envs", "algos", "seeds", "out", "workers", "protocol", "env_options", "algo_options", "train"}
+_TRAIN_KEYS = {"frames", "time_limit"}
+#: The quick training budget of the no-argument default benchmark (about 15 minutes in all).
+QUICK_TRAIN = {"frames": 400_000, "time_limit": 25}
 
 
 class GridError(ValueError):
@@ -54,6 +61,7 @@ class Grid:
         protocol: the evaluation protocol.
         env_options: scenario overrides for every env.
         algo_options: per-algorithm config overrides.
+        train: training budget (``frames``, ``time_limit``) for every learning algorithm.
         out: results directory.
         workers: local worker processes.
     """
@@ -64,6 +72,7 @@ class Grid:
     protocol: EvalProtocol = field(default_factory=EvalProtocol)
     env_options: dict[str, Any] = field(default_factory=dict)
     algo_options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    train: dict[str, Any] = field(default_factory=dict)
     out: str = "results"
     workers: int = 1
 
@@ -109,12 +118,15 @@ class Grid:
         return cells
 
     def _cell(self, env_id: str, algo: str, seed: int) -> Cell:
+        options = dict(self.algo_options.get(algo, {}))
+        if algo_registry.get(algo).learns:
+            options = {**self.train, **options}
         return Cell(
             env_id=env_id,
             algo=algo,
             seed=int(seed),
             env_options=dict(self.env_options),
-            algo_options=dict(self.algo_options.get(algo, {})),
+            algo_options=options,
             protocol=self.protocol,
         )
 
@@ -158,7 +170,7 @@ def load_grid(path: str | Path) -> Grid:
         if not isinstance(data["workers"], int) or data["workers"] < 1:
             raise GridError(f"{path}: workers must be a positive integer")
         grid.workers = data["workers"]
-    for key in ("protocol", "env_options", "algo_options"):
+    for key in ("protocol", "env_options", "algo_options", "train"):
         if key in data and not isinstance(data[key], dict):
             raise GridError(f"{path}: [{key}] must be a table")
     if "protocol" in data:
@@ -169,6 +181,10 @@ def load_grid(path: str | Path) -> Grid:
         stray = sorted(set(data["protocol"]) - {"num_traces", "budget_fracs", "trials"})
         if stray:
             raise GridError(f"{path}: [protocol] has unknown key(s) {', '.join(stray)}")
+    stray = sorted(set(data.get("train", {})) - _TRAIN_KEYS)
+    if stray:
+        raise GridError(f"{path}: [train] has unknown key(s) {', '.join(stray)} (known: frames, time_limit)")
+    grid.train = dict(data.get("train", {}))
     grid.env_options = dict(data.get("env_options", {}))
     algo_options = data.get("algo_options", {})
     for algo, options in algo_options.items():

@@ -32,7 +32,16 @@ from .results import (
     versions,
 )
 
-__all__ = ["Cell", "CellOutcome", "run_cell", "run_grid", "resolve_algo_config", "validate_cells"]
+__all__ = [
+    "Cell",
+    "CellOutcome",
+    "run_cell",
+    "run_grid",
+    "resolve_algo_config",
+    "validate_cells",
+    "reevaluate",
+    "cell_from_run",
+]
 
 
 def _canonical(obj: Any) -> str:
@@ -156,11 +165,11 @@ def _policy_notes(policy: Any) -> dict[str, Any]:
     return notes
 
 
-def run_cell(cell: Cell, out_dir: str | Path, *, resume: bool = True) -> CellOutcome:
+def run_cell(cell: Cell, out_dir: str | Path, *, resume: bool = True, progress: bool = False) -> CellOutcome:
     """Run one cell into ``out_dir/<run_id>``.
 
     Writes ``episodes.parquet`` then ``run.json`` (both atomically). With ``resume``, a cell whose
-    run.json says ``ok`` for the same config is skipped.
+    run.json says ``ok`` for the same config is skipped. ``progress`` lets training show a bar.
 
     Returns:
         The outcome; errors are caught, recorded in run.json and returned, never raised.
@@ -192,26 +201,8 @@ def run_cell(cell: Cell, out_dir: str | Path, *, resume: bool = True) -> CellOut
         algo_config = resolve_algo_config(entry, cell.algo_options, cell.env_id)
         record["algo_config"] = algo_config
 
-        def env_maker(*, split: str = "train", num_envs: int = 1, seed: int | None = None, **extra: Any):
-            options = {**cell.env_options, **extra}
-            return make_env(
-                cell.env_id, num_envs=num_envs, seed=cell.seed if seed is None else seed, split=split, **options
-            )
-
         tic = time.perf_counter()
-        env = env_maker(
-            split="test",
-            num_envs=cell.protocol.episodes_per_trial,
-            privileged=entry.privileged,
-        )
-        ctx = BuildContext(
-            env_id=cell.env_id,
-            env=env,
-            seed=cell.seed,
-            config=algo_config,
-            make_env=env_maker,
-            protocol=cell.protocol,
-        )
+        ctx = _context(cell, entry, algo_config, progress)
         torch.manual_seed(cell.seed)
         policy = entry.build(ctx)
         timings["build_s"] = time.perf_counter() - tic
@@ -220,17 +211,10 @@ def run_cell(cell: Cell, out_dir: str | Path, *, resume: bool = True) -> CellOut
             record["train"] = entry.train(ctx, policy, run_dir)
             timings["train_s"] = time.perf_counter() - tic
         tic = time.perf_counter()
-        if entry.wrap_env is not None:
-            env = entry.wrap_env(env, policy)
-        episodes = evaluate_policy(env, policy, cell.protocol, seed=cell.seed)
+        episodes = _evaluate(cell, entry, ctx, policy)
         timings["eval_s"] = time.perf_counter() - tic
-        episodes.insert(0, "seed", cell.seed)
-        episodes.insert(0, "algo", cell.algo)
-        episodes.insert(0, "env_config", cell.env_config)
-        episodes.insert(0, "env_id", cell.env_id)
-        episodes.insert(0, "run_id", cell.run_id)
         atomic_write_parquet(run_dir / EPISODES_FILE, episodes)
-        record["env"] = env.describe()
+        record["env"] = ctx.env.describe()
         record["policy"] = _policy_notes(policy)
         record["status"] = "ok"
         status, error = "ok", None
@@ -245,6 +229,84 @@ def run_cell(cell: Cell, out_dir: str | Path, *, resume: bool = True) -> CellOut
     return CellOutcome(cell, status, run_dir, seconds, error)
 
 
+def _context(cell: Cell, entry: AlgoEntry, algo_config: dict[str, Any], progress: bool) -> BuildContext:
+    """The build context of a cell: its test env (privileged for the oracle) and an env maker."""
+
+    def env_maker(*, split: str = "train", num_envs: int = 1, seed: int | None = None, **extra: Any):
+        options = {**cell.env_options, **extra}
+        return make_env(
+            cell.env_id, num_envs=num_envs, seed=cell.seed if seed is None else seed, split=split, **options
+        )
+
+    env = env_maker(split="test", num_envs=cell.protocol.episodes_per_trial, privileged=entry.privileged)
+    return BuildContext(
+        env_id=cell.env_id,
+        env=env,
+        seed=cell.seed,
+        config=algo_config,
+        make_env=env_maker,
+        protocol=cell.protocol,
+        progress=progress,
+    )
+
+
+def _evaluate(cell: Cell, entry: AlgoEntry, ctx: BuildContext, policy: Any):
+    """The cell's episodes table: the protocol played by ``policy`` on the test env."""
+    env = entry.wrap_env(ctx.env, policy) if entry.wrap_env is not None else ctx.env
+    episodes = evaluate_policy(env, policy, cell.protocol, seed=cell.seed)
+    for name, value in (("seed", cell.seed), ("algo", cell.algo), ("env_config", cell.env_config),
+                        ("env_id", cell.env_id), ("run_id", cell.run_id)):
+        episodes.insert(0, name, value)
+    return episodes
+
+
+def cell_from_run(run: dict[str, Any]) -> Cell:
+    """The cell a run.json describes."""
+    config = run["config"]
+    return Cell(
+        env_id=config["env_id"],
+        algo=config["algo"],
+        seed=int(config["seed"]),
+        env_options=dict(config["env_options"]),
+        algo_options=dict(config["algo_options"]),
+        protocol=EvalProtocol.from_config(config["protocol"]),
+    )
+
+
+def reevaluate(run_dir: str | Path):
+    """Evaluate a finished run again from what it saved, without training.
+
+    A learned policy is rebuilt from the run's resolved config and its saved weights
+    (``policy.pt``); a fixed policy is rebuilt as the run built it.
+
+    Returns:
+        ``(new, stored)``: the episodes table just computed and the one the run stored.
+
+    Raises:
+        ValueError: if the directory holds no finished run or its weights are missing.
+    """
+    run_dir = Path(run_dir)
+    run = read_run(run_dir)
+    if run is None:
+        raise ValueError(f"{run_dir} has no run.json")
+    if run.get("status") != "ok" or not (run_dir / EPISODES_FILE).exists():
+        raise ValueError(f"{run_dir} is not a finished run (status {run.get('status')!r})")
+    cell = cell_from_run(run)
+    entry = algo_registry.get(cell.algo)
+    ctx = _context(cell, entry, dict(run["algo_config"]), progress=False)
+    torch.manual_seed(cell.seed)
+    policy = entry.build(ctx)
+    if entry.learns:
+        from .algorithms.common import WEIGHTS_FILE, load_weights
+
+        if not (run_dir / WEIGHTS_FILE).exists():
+            raise ValueError(f"{run_dir} has no {WEIGHTS_FILE} to evaluate")
+        load_weights(policy, run_dir)
+    import pandas as pd
+
+    return _evaluate(cell, entry, ctx, policy), pd.read_parquet(run_dir / EPISODES_FILE)
+
+
 def _worker_init(threads: int) -> None:
     torch.set_num_threads(threads)
 
@@ -256,6 +318,7 @@ def run_grid(
     workers: int = 1,
     resume: bool = True,
     on_done: Callable[[CellOutcome], None] | None = None,
+    progress: bool = False,
 ) -> list[CellOutcome]:
     """Run every cell, in this process (``workers=1``) or in local worker processes.
 
@@ -267,6 +330,7 @@ def run_grid(
         workers: worker processes.
         resume: skip cells already finished with the same config.
         on_done: called with each outcome as it completes (progress reporting).
+        progress: let training show progress bars (in-process runs only).
 
     Returns:
         The outcomes, in the order of ``cells``.
@@ -276,7 +340,7 @@ def run_grid(
     outcomes: dict[int, CellOutcome] = {}
     if workers <= 1 or len(cells) <= 1:
         for i, cell in enumerate(cells):
-            outcomes[i] = run_cell(cell, out_dir, resume=resume)
+            outcomes[i] = run_cell(cell, out_dir, resume=resume, progress=progress)
             if on_done:
                 on_done(outcomes[i])
     else:

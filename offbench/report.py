@@ -666,8 +666,12 @@ def _document(
                    ("table", _overall_table(overall))]
     for env in envs:
         blocks += [("h2", env.label), ("table", _leaderboard_table(env))]
-        for name in env.single_seed:
-            blocks.append(("warning", f"{name} has a single seed on {env.label}."))
+        if env.single_seed:
+            blocks.append(("warning", f"{', '.join(env.single_seed)}: a single seed on {env.label}."))
+        unscored = [f"{r.algo} {r.episodes - r.scored}" for r in env.table.itertuples(index=False) if r.scored < r.episodes]
+        if unscored:
+            blocks.append(("p", "Episodes without a score (the oracle did no better than all-robot there, so the "
+                                "score is undefined) are left out of the scores: " + ", ".join(unscored) + "."))
         for note in env.notes:
             blocks.append(("p", note))
         poi = _poi_table(env)

@@ -1,4 +1,4 @@
-"""Leaderboard statistics after rliable's recommendations, on numpy and scipy only.
+"""Leaderboard statistics after rliable's recommendations, on numpy alone.
 
 The unit of analysis is the *run*: one (env, policy, seed) cell, scored by the mean normalised
 score over its evaluation episodes. Envs are the *strata* (rliable's tasks). Point estimates are
