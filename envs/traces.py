@@ -294,15 +294,15 @@ class TraceBank:
             )
         )
         if feature_cols:
-            features = torch.as_tensor(
-                frame[feature_cols].to_numpy(np.float32).reshape(len(ids), horizon, -1)
+            features = torch.from_numpy(
+                np.array(frame[feature_cols].to_numpy(np.float32).reshape(len(ids), horizon, -1))
             )
         else:
             features = torch.zeros(len(ids), horizon, 0)
         embedding = None
         if emb_cols:
-            embedding = torch.as_tensor(
-                frame[emb_cols].to_numpy(np.float32).reshape(len(ids), horizon, -1)
+            embedding = torch.from_numpy(
+                np.array(frame[emb_cols].to_numpy(np.float32).reshape(len(ids), horizon, -1))
             )
         provenance = dict(meta.get("provenance", {}))
         provenance.setdefault("source", source)

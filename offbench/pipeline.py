@@ -12,6 +12,7 @@ import json
 import os
 import time
 import traceback
+from contextlib import contextmanager
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from multiprocessing import get_context
@@ -165,6 +166,26 @@ def _policy_notes(policy: Any) -> dict[str, Any]:
     return notes
 
 
+#: Environment variable that sets torch's intra-op threads per cell (default 1).
+THREADS_VARIABLE = "OFFBENCH_NUM_THREADS"
+
+
+@contextmanager
+def cell_threads():
+    """Run a cell with ``OFFBENCH_NUM_THREADS`` torch threads (1 by default), then restore.
+
+    A batched env step and these small networks are many small ops: a second intra-op thread buys
+    nothing and, when the other core is busy, makes every op wait for it (a2c-lstm trains at about
+    13,000 frames/s on one thread and 550 on two here). Use ``--workers`` to use more cores.
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(os.environ.get(THREADS_VARIABLE, "1"))))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def run_cell(cell: Cell, out_dir: str | Path, *, resume: bool = True, progress: bool = False) -> CellOutcome:
     """Run one cell into ``out_dir/<run_id>``.
 
@@ -174,6 +195,11 @@ def run_cell(cell: Cell, out_dir: str | Path, *, resume: bool = True, progress: 
     Returns:
         The outcome; errors are caught, recorded in run.json and returned, never raised.
     """
+    with cell_threads():
+        return _run_cell(cell, out_dir, resume=resume, progress=progress)
+
+
+def _run_cell(cell: Cell, out_dir: str | Path, *, resume: bool, progress: bool) -> CellOutcome:
     run_dir = Path(out_dir) / cell.run_id
     config_hash = cell.config_hash()
     previous = read_run(run_dir)
@@ -295,7 +321,8 @@ def reevaluate(run_dir: str | Path):
     entry = algo_registry.get(cell.algo)
     ctx = _context(cell, entry, dict(run["algo_config"]), progress=False)
     torch.manual_seed(cell.seed)
-    policy = entry.build(ctx)
+    with cell_threads():
+        policy = entry.build(ctx)
     if entry.learns:
         from .algorithms.common import WEIGHTS_FILE, load_weights
 
@@ -304,7 +331,9 @@ def reevaluate(run_dir: str | Path):
         load_weights(policy, run_dir)
     import pandas as pd
 
-    return _evaluate(cell, entry, ctx, policy), pd.read_parquet(run_dir / EPISODES_FILE)
+    with cell_threads():
+        new = _evaluate(cell, entry, ctx, policy)
+    return new, pd.read_parquet(run_dir / EPISODES_FILE)
 
 
 def _worker_init(threads: int) -> None:

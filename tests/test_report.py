@@ -204,9 +204,15 @@ def test_html_is_self_contained(report):
     assert row["mean return"] in text and row["IQM score [95% CI]"] in text and BROKEN in text
 
 
+def _stable_lines(path: Path, out_dir: Path) -> list[str]:
+    # The line naming the checkout's current commit changes when someone commits meanwhile.
+    text = path.read_text().replace(str(out_dir), "OUT")
+    return [line for line in text.splitlines() if not line.startswith("- report made by offbench")]
+
+
 def test_same_seed_same_report(results, report, tmp_path):
     again = write_report(results, tmp_path / "again", seed=0, reps=REPS)
-    assert (again / "leaderboard.md").read_text().replace(str(again), str(report)) == (report / "leaderboard.md").read_text()
+    assert _stable_lines(again / "leaderboard.md", again) == _stable_lines(report / "leaderboard.md", report)
     for png in report.glob("*.png"):
         assert (again / png.name).read_bytes() == png.read_bytes(), png.name
 
