@@ -19,7 +19,6 @@ from typing import Any
 import torch
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
-from torchrl.collectors import Collector
 from torchrl.envs import RewardSum
 from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import A2CLoss
@@ -37,6 +36,7 @@ from .common import (
     mlp,
     recurrent_env,
     save_weights,
+    train_collector,
     train_env,
 )
 
@@ -91,16 +91,7 @@ def train_a2c(ctx: BuildContext, policy: RecurrentActorCritic, run_dir: Path) ->
     env = wrap_env(train_env(ctx, cfg), policy).append_transform(RewardSum())
     frames_per_batch = int(cfg["num_envs"]) * int(cfg["rollout"])
     total_frames = frames_budget(cfg)
-    collector = Collector(
-        env,
-        policy.collector_policy(),
-        frames_per_batch=frames_per_batch,
-        total_frames=total_frames,
-        auto_register_policy_transforms=False,
-        policy_device="cpu",
-        env_device="cpu",
-        storing_device="cpu",
-    )
+    collector = train_collector(env, policy.collector_policy(), frames_per_batch, total_frames)
     # An LSTM critic cannot be vmapped over the batch: GAE runs it as a recurrent module.
     advantage = GAE(gamma=cfg["gamma"], lmbda=cfg["lmbda"], value_network=policy.critic, deactivate_vmap=True)
     loss = A2CLoss(

@@ -19,6 +19,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
+from torchrl.collectors import Collector
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.modules import LSTMModule, MaskedCategorical, ProbabilisticActor
 from torchrl.modules.utils import get_primers_from_module
@@ -26,6 +27,7 @@ from torchrl.modules.utils import get_primers_from_module
 __all__ = [
     "load_algo_config",
     "train_env",
+    "train_collector",
     "recurrent_env",
     "masked_actor",
     "lstm_trunk",
@@ -64,6 +66,21 @@ def train_env(ctx: Any, config: dict[str, Any]):
     from offbench.evaluation import derive_seed
 
     return ctx.make_env(split="train", num_envs=int(config["num_envs"]), seed=derive_seed(ctx.seed, "train"))
+
+
+def train_collector(env: Any, policy: nn.Module, frames_per_batch: int, total_frames: int, **kwargs: Any) -> Collector:
+    """The training collector: one process, everything on the CPU, policy transforms explicit."""
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=total_frames,
+        auto_register_policy_transforms=False,
+        policy_device="cpu",
+        env_device="cpu",
+        storing_device="cpu",
+        **kwargs,
+    )
 
 
 def recurrent_env(env: Any, module: nn.Module) -> TransformedEnv:

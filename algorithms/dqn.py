@@ -15,7 +15,6 @@ from typing import Any
 import torch
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.envs import RewardSum, TransformedEnv
@@ -23,7 +22,16 @@ from torchrl.modules import EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, SoftUpdate
 
 from ..registry import AlgoEntry, BuildContext
-from .common import TrainLog, finished_mean_return, frames_budget, load_algo_config, mlp, save_weights, train_env
+from .common import (
+    TrainLog,
+    finished_mean_return,
+    frames_budget,
+    load_algo_config,
+    mlp,
+    save_weights,
+    train_collector,
+    train_env,
+)
 
 __all__ = ["QPolicy", "DQN", "train_dqn"]
 
@@ -73,16 +81,12 @@ def train_dqn(ctx: BuildContext, policy: QPolicy, run_dir: Path) -> dict[str, An
         annealing_num_steps=int(cfg["eps_frames"]),
         action_mask_key="action_mask",
     )
-    collector = Collector(
+    collector = train_collector(
         env,
         TensorDictSequential(policy.qnet, explore),
-        frames_per_batch=frames_per_batch,
-        total_frames=total_frames,
+        frames_per_batch,
+        total_frames,
         init_random_frames=int(cfg["init_random_frames"]),
-        auto_register_policy_transforms=False,
-        policy_device="cpu",
-        env_device="cpu",
-        storing_device="cpu",
     )
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(int(cfg["buffer_size"])),

@@ -14,7 +14,6 @@ from typing import Any
 import torch
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
-from torchrl.collectors import Collector
 from torchrl.envs import RewardSum, TransformedEnv
 from torchrl.modules import ValueOperator, set_recurrent_mode
 from torchrl.objectives import ClipPPOLoss
@@ -31,6 +30,7 @@ from .common import (
     mlp,
     recurrent_env,
     save_weights,
+    train_collector,
     train_env,
 )
 
@@ -85,16 +85,7 @@ def train_ppo(ctx: BuildContext, policy: MLPActorCritic | RecurrentActorCritic, 
     num_envs = int(cfg["num_envs"])
     frames_per_batch = num_envs * int(cfg["rollout"])
     total_frames = frames_budget(cfg)
-    collector = Collector(
-        env,
-        policy.collector_policy(),
-        frames_per_batch=frames_per_batch,
-        total_frames=total_frames,
-        auto_register_policy_transforms=False,
-        policy_device="cpu",
-        env_device="cpu",
-        storing_device="cpu",
-    )
+    collector = train_collector(env, policy.collector_policy(), frames_per_batch, total_frames)
     advantage = GAE(
         gamma=cfg["gamma"], lmbda=cfg["lmbda"], value_network=policy.critic, deactivate_vmap=recurrent
     )

@@ -73,11 +73,6 @@ class HeuristicPolicy(TensorDictModuleBase):
         tensordict.set("action", action)
         return tensordict
 
-    def _finish_step(self, mask: torch.Tensor, prefer_cloud: torch.Tensor) -> torch.Tensor:
-        """Staged protocol: end the time step with the preferred cache (falling back if empty)."""
-        cloud = prefer_cloud & mask[..., REUSE_CLOUD] | ~mask[..., REUSE_ROBOT]
-        return torch.where(cloud, REUSE_CLOUD, REUSE_ROBOT)
-
 
 class RandomPolicy(HeuristicPolicy):
     """Uniform over the valid actions (the paper's random baseline, mask-respecting).
@@ -282,31 +277,27 @@ def _grid(start: float, stop: float, step: float) -> list[float]:
     return [round(start + i * step, 6) for i in range(n)]
 
 
-def _build_threshold(ctx: BuildContext) -> ThresholdPolicy:
-    if ctx.config.get("threshold") is not None:
-        return ThresholdPolicy(ctx.env, float(ctx.config["threshold"]))
-    best, scores = sweep_on_validation(
-        ctx, ThresholdPolicy, _grid(0.0, 1.0, float(ctx.config["step"]))
-    )
-    policy = ThresholdPolicy(ctx.env, best)
-    policy.tuning = {"parameter": "threshold", "best": best, "validation_returns": scores}
-    return policy
+def _tuned_builder(cls: type[HeuristicPolicy], parameter: str, low: float, high: float):
+    """A build function: ``cls(env, value)`` with ``value`` from the config or a validation sweep.
+
+    The sweep covers ``low..high`` in steps of the config's ``step``; what it chose and every
+    candidate's validation return are kept on the policy as ``tuning`` (run.json records them).
+    """
+
+    def build(ctx: BuildContext) -> HeuristicPolicy:
+        if ctx.config.get(parameter) is not None:
+            return cls(ctx.env, float(ctx.config[parameter]))
+        best, scores = sweep_on_validation(ctx, cls, _grid(low, high, float(ctx.config["step"])))
+        policy = cls(ctx.env, best)
+        policy.tuning = {"parameter": parameter, "best": best, "validation_returns": scores}
+        return policy
+
+    return build
 
 
 def _build_percentile(ctx: BuildContext) -> PercentilePolicy:
     env = ctx.make_env(split="val")
     return PercentilePolicy(ctx.env, env.bank.robot_conf)
-
-
-def _build_budget_aware(ctx: BuildContext) -> BudgetAwarePolicy:
-    if ctx.config.get("distance") is not None:
-        return BudgetAwarePolicy(ctx.env, float(ctx.config["distance"]))
-    best, scores = sweep_on_validation(
-        ctx, BudgetAwarePolicy, _grid(0.05, 0.5, float(ctx.config["step"]))
-    )
-    policy = BudgetAwarePolicy(ctx.env, best)
-    policy.tuning = {"parameter": "distance", "best": best, "validation_returns": scores}
-    return policy
 
 
 RANDOM = AlgoEntry(
@@ -328,7 +319,7 @@ ALL_CLOUD = AlgoEntry(
 THRESHOLD = AlgoEntry(
     id="threshold",
     description="offload when robot confidence < threshold; threshold swept on validation traces",
-    build=_build_threshold,
+    build=_tuned_builder(ThresholdPolicy, "threshold", 0.0, 1.0),
     defaults={"threshold": None, "step": 0.05},
 )
 PERCENTILE = AlgoEntry(
@@ -339,6 +330,6 @@ PERCENTILE = AlgoEntry(
 BUDGET_AWARE = AlgoEntry(
     id="budget-aware",
     description="ask the cloud when the input changed, spending the budget evenly; swept on validation",
-    build=_build_budget_aware,
+    build=_tuned_builder(BudgetAwarePolicy, "distance", 0.05, 0.5),
     defaults={"distance": None, "step": 0.025},
 )
