@@ -182,13 +182,15 @@ class TrainLog:
         return time.perf_counter() - self._start
 
     def log(self, frames: int, mean_return: float, **losses: float) -> None:
-        """Record one batch: frames so far, mean return of the episodes it finished, losses."""
+        """Record one batch: frames so far, mean return of the episodes it finished (NaN if none
+        did), losses."""
         row = {"frames": frames, "wall_time": round(self.elapsed, 3), "mean_return": mean_return}
         row.update({k: float(v) for k, v in losses.items()})
         self.rows.append(row)
         if self._bar is not None:
             self._bar.update(frames - self._bar.n)
-            self._bar.set_postfix_str(f"return {mean_return:.1f}")
+            if not math.isnan(mean_return):  # batches where no episode ended keep the last value
+                self._bar.set_postfix_str(f"return {mean_return:.1f}")
 
     def close(self) -> dict[str, Any]:
         """Write ``train.csv`` and return a summary for run.json."""
