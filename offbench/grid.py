@@ -20,8 +20,8 @@ A grid file looks like ``benchmarks/grids/default.toml``::
     step = 0.05
 
     [train]                       # optional; training budget of every learning algorithm
-    frames = 400_000              # (per-algorithm algo_options override it)
-    time_limit = 25               # seconds
+    frames = 250_000              # (per-algorithm algo_options override it)
+    time_limit = 600              # seconds, at most
 """
 
 from __future__ import annotations
@@ -42,8 +42,9 @@ __all__ = ["Grid", "load_grid", "DEFAULT_ENVS", "GridError", "QUICK_TRAIN"]
 DEFAULT_ENVS = ("Faces-v0", "Faces-Staged-v0")
 _KEYS = {"envs", "algos", "seeds", "out", "workers", "protocol", "env_options", "algo_options", "train"}
 _TRAIN_KEYS = {"frames", "time_limit"}
-#: The quick training budget of the no-argument default benchmark (about 15 minutes in all).
-QUICK_TRAIN = {"frames": 400_000, "time_limit": 25}
+#: The quick training budget of the no-argument default benchmark (about 15 minutes in all). A
+#: frame budget, not a time limit, so the results do not depend on how busy the machine is.
+QUICK_TRAIN = {"frames": 250_000}
 
 
 class GridError(ValueError):

@@ -264,7 +264,10 @@ class _Plots:
     def _palette(self, algos: list[str]) -> dict[str, Any]:
         # One colour per policy across every figure and env; the oracle is grey, as in the paper.
         others = [a for a in sorted(algos) if a != "oracle"]
-        colours = [c for i, c in enumerate(self.sns.color_palette("tab10", 10)) if i != 7]
+        # tab10 without its grey, then the light halves of tab20's pairs: 18 distinct colours before
+        # falling back to evenly spaced hues, which look alike for neighbours.
+        tab20 = self.sns.color_palette("tab20", 20)
+        colours = [tab20[2 * i] for i in range(10) if i != 7] + [tab20[2 * i + 1] for i in range(10) if i != 7]
         if len(others) > len(colours):
             colours = list(self.sns.color_palette("husl", len(others)))
         palette = {a: colours[i] for i, a in enumerate(others)}
@@ -285,7 +288,7 @@ class _Plots:
             buffer = io.BytesIO()
             # No software tag: the bytes then depend only on the data and the seed.
             fig.savefig(buffer, format="png", dpi=DPI, metadata={"Software": None})
-        return buffer.getvalue()
+        return _palette_png(buffer.getvalue())
 
     def _mean_ci(self, frame: pd.DataFrame, column: str, *names: object) -> stats.Interval:
         """Mean per episode with a bootstrap interval: episodes resampled within each run."""
@@ -377,28 +380,25 @@ class _Plots:
         achievable = table[table["algo"] != "oracle"].reset_index(drop=True)
 
         def draw(ax) -> None:
+            # A legend, not labels by the points: policies often sit close together or on top of
+            # one another (a threshold tuned down to all-robot).
             for row in table.itertuples(index=False):
-                ax.scatter(row.cost, row.accuracy, s=30, color=self.palette[row.algo], zorder=3)
-            # Policies with the same point (e.g. a threshold tuned down to all-robot) share one label.
-            labels = table.groupby([table["cost"].round(6), table["accuracy"].round(6)], sort=True)["algo"]
-            points = [(cost, accuracy, ", ".join(names)) for (cost, accuracy), names in labels]
-            for (cost, accuracy, text), below in zip(points, _label_below(points)):
-                ax.annotate(text, (cost, accuracy), textcoords="offset points", xytext=(4, -10 if below else 3),
-                            fontsize=7)
+                ax.scatter(row.cost, row.accuracy, s=34, color=self.palette[row.algo], zorder=3, label=row.algo,
+                           edgecolors="white", linewidths=0.5)
             if not achievable.empty:
                 front = _pareto_front(achievable["cost"].to_numpy(), achievable["accuracy"].to_numpy())
                 ax.plot(achievable["cost"].to_numpy()[front], achievable["accuracy"].to_numpy()[front],
                         linestyle="--", color="black", linewidth=0.8, drawstyle="steps-post", marker="o",
-                        markersize=9, markerfacecolor="none", label="Pareto front (oracle excluded)", zorder=2)
-                ax.legend(loc="lower right")
+                        markersize=10, markerfacecolor="none", label="Pareto front\n(oracle excluded)", zorder=2)
             ax.set_title(f"{env.label}: accuracy against cost (one point per policy)")
             ax.set_xlabel("mean query cost per episode (−cost term, reward units)")
             ax.set_ylabel("mean accuracy (fraction of steps correct)")
-            ax.margins(x=0.12, y=0.08)
+            ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), title="policy (best score first)")
+            ax.margins(x=0.08, y=0.08)
 
         return _Figure(f"{env.slug}-pareto.png", f"{env.label}: mean accuracy against mean query cost; the dashed "
                        "line joins the policies (other than the oracle) that no other beats on both.",
-                       self._render(draw, 6.5, 4.0))
+                       self._render(draw, 7.5, 4.0))
 
     def profile(self, env: _EnvResult) -> _Figure:
         taus = _profile_taus(env.episodes["score"])
@@ -438,19 +438,33 @@ class _Plots:
                        "frames, from each learned run's train.csv.", self._render(draw, 7.0, 3.8))
 
 
-def _label_below(points: list[tuple[float, float, str]]) -> list[bool]:
-    """For labels in cost order, whether to put each below its point, so close neighbours alternate."""
-    if not points:
-        return []
-    costs = np.array([p[0] for p in points])
-    accs = np.array([p[1] for p in points])
-    dx = max(float(np.ptp(costs)), 1e-9) * 0.12
-    dy = max(float(np.ptp(accs)), 1e-9) * 0.06
-    below = [False]
-    for i in range(1, len(points)):
-        close = abs(costs[i] - costs[i - 1]) < dx and abs(accs[i] - accs[i - 1]) < dy
-        below.append(not below[-1] if close else False)
-    return below
+def _palette_png(data: bytes, colours: int = 256) -> bytes:
+    """A PNG re-encoded with a palette of its most frequent colours, about three times smaller.
+
+    Figures are flat fills, lines and text, so their most frequent colours hold every fill and line
+    colour exactly; the rare rest (anti-aliased edges) maps to the nearest kept colour. Adaptive
+    quantisers instead merge small areas of similar hues (two policies' legend swatches).
+    """
+    from PIL import Image
+
+    image = Image.open(io.BytesIO(data)).convert("RGB")
+    pixels = np.asarray(image, dtype=np.int64).reshape(-1, 3)
+    packed = (pixels[:, 0] << 16) | (pixels[:, 1] << 8) | pixels[:, 2]
+    unique, inverse, counts = np.unique(packed, return_inverse=True, return_counts=True)
+    kept = unique[np.argsort(-counts, kind="stable")[:colours]]
+
+    def rgb(values: np.ndarray) -> np.ndarray:
+        return np.stack([(values >> 16) & 255, (values >> 8) & 255, values & 255], axis=1).astype(np.float32)
+
+    source, palette = rgb(unique), rgb(kept)
+    # Squared distances |s|^2 - 2 s.p + |p|^2, as one (unique colours x palette) product.
+    distance = (source**2).sum(1)[:, None] - 2.0 * source @ palette.T + (palette**2).sum(1)[None, :]
+    index = distance.argmin(axis=1).astype(np.uint8)[inverse.reshape(-1)]
+    out = Image.frombytes("P", image.size, index.tobytes())
+    out.putpalette(palette.astype(np.uint8).reshape(-1).tolist())
+    buffer = io.BytesIO()
+    out.save(buffer, format="png", optimize=True)
+    return buffer.getvalue()
 
 
 def _pareto_front(cost: np.ndarray, accuracy: np.ndarray) -> np.ndarray:
@@ -568,7 +582,7 @@ def _distinct(values: list[Any]) -> str:
     counts = Counter("unknown" if v is None else str(v) for v in values)
     if len(counts) == 1:
         return next(iter(counts))
-    return ", ".join(f"{v} ({n} runs)" for v, n in sorted(counts.items()))
+    return ", ".join(f"{v} ({n} run{'s' if n > 1 else ''})" for v, n in sorted(counts.items()))
 
 
 def _protocol_lines(finished: dict[str, tuple[Path, dict]]) -> list[str]:
