@@ -117,3 +117,22 @@ def test_learning_moves_the_score_on_an_easy_variant(tmp_path):
     # Paired over identical episodes; five standard errors above zero cannot happen by chance.
     standard_error = diff.std(ddof=1) / np.sqrt(len(diff))
     assert diff.mean() > 5 * standard_error and diff.mean() > 10.0, (diff.mean(), standard_error)
+
+
+def test_config_precedence_defaults_env_preset_user():
+    from offbench.registry import AlgoEntry
+
+    entry = AlgoEntry(
+        id="demo-learner",
+        description="",
+        build=lambda ctx: None,
+        defaults={"lr": 1.0, "frames": 10, "preset": "base"},
+        env_defaults={"Faces-Staged-v0": {"lr": 2.0}},
+        presets={"base": {}, "paper": {"lr": 3.0, "frames": 20}},
+    )
+    assert resolve_algo_config(entry, {}, "Faces-v0")["lr"] == 1.0
+    assert resolve_algo_config(entry, {}, "Faces-Staged-v0")["lr"] == 2.0
+    assert resolve_algo_config(entry, {"preset": "paper"}, "Faces-Staged-v0")["lr"] == 3.0
+    assert resolve_algo_config(entry, {"preset": "paper", "lr": 4.0}, "Faces-v0") == {"lr": 4.0, "frames": 20, "preset": "paper"}
+    with pytest.raises(ValueError, match="has no option"):
+        resolve_algo_config(entry, {"learning_rate": 1.0}, "Faces-v0")
