@@ -16,7 +16,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from ..registry import AlgoEntry, BuildContext
+from ..registry import AlgoEntry
 from .oracle_dp import solve_oracle
 
 __all__ = ["OraclePolicy", "ORACLE"]

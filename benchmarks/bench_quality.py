@@ -15,12 +15,10 @@ Targets: a2c-lstm >= 0.73 (the published policy), the best learned policy >= 0.9
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
-from offbench.evaluation import EvalProtocol
 from offbench.pipeline import Cell, run_grid
 from offbench.results import load_episodes, read_run
 from offbench.scores import add_normalized_score
@@ -53,7 +51,7 @@ def main() -> None:
         if outcome.status == "failed":
             print(f"FAILED {outcome.cell.run_id}: {outcome.error}")
     episodes = add_normalized_score(load_episodes(args.out)[0])
-    print(f"\n| algorithm | env | score (mean over seeds) | 95% bootstrap CI | seeds | train frames/s | frames | train s |")
+    print("\n| algorithm | env | score (mean over seeds) | 95% bootstrap CI | seeds | train frames/s | frames | train s |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for algo in algos:
         for env in envs:

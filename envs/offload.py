@@ -29,7 +29,6 @@ DEFAULT_BUDGET_FRACS = (0.1, 0.2, 0.5, 0.7, 1.0)
 
 _INFO_FLOAT = ("loss", "cost", "cloud_delay", "bytes_sent")
 _INFO_BOOL = ("correct", "scored", "robot_query", "cloud_query")
-_INFO_LONG = ("action", "t", "episode")
 _PRIVILEGED_TRACE = ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf")
 
 
