@@ -15,6 +15,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from ..options import Option
 from ..registry import AlgoEntry, BuildContext
 
 __all__ = [
@@ -305,31 +306,48 @@ RANDOM = AlgoEntry(
     description="uniform over the valid actions (seeded, reseeded per trial)",
     build=lambda ctx: RandomPolicy(ctx.env, seed=ctx.seed),
     stochastic=True,
+    reseed=lambda policy, seed: policy.reseed(seed),
+    splits=(),
 )
 ALL_ROBOT = AlgoEntry(
     id="all-robot",
     description="query the on-board model at every step (score 0 of the normalised score)",
     build=lambda ctx: AllRobotPolicy(ctx.env),
+    splits=(),
 )
 ALL_CLOUD = AlgoEntry(
     id="all-cloud",
     description="query the cloud every T/N_budget steps and hold its answer (the paper's)",
     build=lambda ctx: AllCloudPolicy(ctx.env),
+    splits=(),
 )
 THRESHOLD = AlgoEntry(
     id="threshold",
     description="offload when robot confidence < threshold; threshold swept on validation traces",
     build=_tuned_builder(ThresholdPolicy, "threshold", 0.0, 1.0),
     defaults={"threshold": None, "step": 0.05},
+    options={
+        "threshold": Option("float", doc="fixed threshold (no sweep)", low=0.0, high=1.0, nullable=True),
+        "step": Option("float", default=0.05, doc="sweep step", low=0.0, low_open=True, high=1.0),
+    },
+    splits=("val",),
+    sweep_size=lambda config: 0 if config.get("threshold") is not None else len(_grid(0.0, 1.0, float(config["step"]))),
 )
 PERCENTILE = AlgoEntry(
     id="percentile",
     description="the paper's heuristic: offload the budget-fraction least-confident inputs",
     build=_build_percentile,
+    splits=("val",),
 )
 BUDGET_AWARE = AlgoEntry(
     id="budget-aware",
     description="ask the cloud when the input changed, spending the budget evenly; swept on validation",
     build=_tuned_builder(BudgetAwarePolicy, "distance", 0.05, 0.5),
     defaults={"distance": None, "step": 0.025},
+    options={
+        "distance": Option("float", doc="fixed distance threshold (no sweep)", low=0.0, high=1.0, nullable=True),
+        "step": Option("float", default=0.025, doc="sweep step", low=0.0, low_open=True, high=0.45),
+    },
+    splits=("val",),
+    sweep_size=lambda config: 0 if config.get("distance") is not None else len(_grid(0.05, 0.5, float(config["step"]))),
 )

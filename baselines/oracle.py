@@ -101,4 +101,5 @@ ORACLE = AlgoEntry(
     description="hindsight optimum: exact dynamic program over each episode (the upper bound)",
     build=lambda ctx: OraclePolicy(ctx.env),
     privileged=True,
+    splits=(),
 )

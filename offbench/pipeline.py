@@ -9,10 +9,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 import traceback
-from contextlib import contextmanager
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from multiprocessing import get_context
@@ -23,6 +21,7 @@ import torch
 
 from . import make_env
 from .evaluation import EvalProtocol, evaluate_policy
+from .threads import torch_threads
 from .registry import AlgoEntry, BuildContext, algo_registry, env_registry
 from .results import (
     EPISODES_FILE,
@@ -166,24 +165,9 @@ def _policy_notes(policy: Any) -> dict[str, Any]:
     return notes
 
 
-#: Environment variable that sets torch's intra-op threads per cell (default 1).
-THREADS_VARIABLE = "OFFBENCH_NUM_THREADS"
-
-
-@contextmanager
 def cell_threads():
-    """Run a cell with ``OFFBENCH_NUM_THREADS`` torch threads (1 by default), then restore.
-
-    A batched env step and these small networks are many small ops: a second intra-op thread buys
-    nothing and, when the other core is busy, makes every op wait for it (a2c-lstm trains at about
-    13,000 frames/s on one thread and 550 on two here). Use ``--workers`` to use more cores.
-    """
-    before = torch.get_num_threads()
-    torch.set_num_threads(max(1, int(os.environ.get(THREADS_VARIABLE, "1"))))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
+    """Run a cell on ``OFFBENCH_NUM_THREADS`` torch threads (see :mod:`offbench.threads`)."""
+    return torch_threads()
 
 
 def run_cell(cell: Cell, out_dir: str | Path, *, resume: bool = True, progress: bool = False) -> CellOutcome:
@@ -336,10 +320,6 @@ def reevaluate(run_dir: str | Path):
     return new, pd.read_parquet(run_dir / EPISODES_FILE)
 
 
-def _worker_init(threads: int) -> None:
-    torch.set_num_threads(threads)
-
-
 def run_grid(
     cells: Iterable[Cell],
     out_dir: str | Path,
@@ -373,10 +353,7 @@ def run_grid(
             if on_done:
                 on_done(outcomes[i])
     else:
-        threads = max(1, (os.cpu_count() or 1) // workers)
-        with ProcessPoolExecutor(
-            max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_init, initargs=(threads,)
-        ) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
             futures = {pool.submit(run_cell, cell, out_dir, resume=resume): i for i, cell in enumerate(cells)}
             for future in as_completed(futures):
                 i = futures[future]

@@ -4,31 +4,62 @@ Built-ins and plugins register the same way: a distribution declares an entry po
 ``offbench.envs`` (an :class:`EnvEntry`) or ``offbench.algorithms`` (an :class:`AlgoEntry`), named
 by the registry id. For quick experiments, :func:`register_env` / :func:`register_algorithm` add an
 entry in-process.
+
+Trust rules, so that a plugin can never change a number without a word:
+
+* An id is registered once. A plugin id that clashes with one of offbench's own is refused (the
+  built-in stays, and ``offbench list`` and ``offbench run`` say so, naming both sources); an id
+  that two plugins both register is refused for both (offbench does not guess which is meant).
+  The references of the normalised score, ``all-robot`` and ``oracle``, are built-ins and so can
+  never be replaced. In-process registration of an id that exists is an error.
+* A broken entry point (its module does not import, the object is not an entry, its id does not
+  match the entry point's name) does not block anything that does not need it: it is listed as
+  broken with a one-line reason, and only a request for that id fails.
 """
 
 from __future__ import annotations
 
 import difflib
+import hashlib
+import importlib.util
 import re
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from importlib.metadata import entry_points
-from typing import Any, Callable, Generic, TypeVar
+from importlib.metadata import EntryPoint, entry_points
+from typing import Any, Generic, TypeVar
+
+from .options import Option, infer_options
 
 __all__ = [
     "EnvEntry",
     "AlgoEntry",
     "BuildContext",
+    "EntrySource",
     "UnknownIdError",
+    "BrokenEntryError",
+    "RegistrationError",
     "env_registry",
     "algo_registry",
     "register_env",
     "register_algorithm",
+    "REFERENCE_IDS",
 ]
 
 ENV_GROUP = "offbench.envs"
 ALGO_GROUP = "offbench.algorithms"
+#: The distribution whose entries are the built-ins.
+BUILTIN_DISTRIBUTION = "offbench"
+#: The two policies every normalised score is computed against; they can never be replaced.
+REFERENCE_IDS = ("all-robot", "oracle")
 _ENV_ID = re.compile(r"^[A-Za-z][A-Za-z0-9_.-]*-v\d+$")
 _ALGO_ID = re.compile(r"^[a-z][a-z0-9_.-]*$")
+#: Splits a scenario can have.
+SPLIT_NAMES = ("train", "val", "test")
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
 
 
 class UnknownIdError(KeyError):
@@ -38,6 +69,58 @@ class UnknownIdError(KeyError):
         return str(self.args[0])
 
 
+class BrokenEntryError(LookupError):
+    """A requested id whose entry point could not be loaded or was refused (one-line reason)."""
+
+
+class RegistrationError(ValueError):
+    """An entry that cannot be registered (invalid, or its id is taken)."""
+
+
+@dataclass(frozen=True)
+class EntrySource:
+    """Where a registered entry comes from.
+
+    Attributes:
+        distribution: the installed distribution that declares it (``"offbench"`` for the
+            built-ins), or ``"in-process"`` for :func:`register_env` / :func:`register_algorithm`.
+        version: that distribution's version (``""`` in-process).
+        module: the module that defines the entry object.
+    """
+
+    distribution: str
+    version: str
+    module: str
+
+    def __str__(self) -> str:
+        return f"{self.distribution} {self.version}".strip()
+
+    @property
+    def builtin(self) -> bool:
+        """Whether this is one of offbench's own entries."""
+        return self.distribution == BUILTIN_DISTRIBUTION
+
+    def code_digest(self) -> str | None:
+        """SHA-256 of the defining module's source file (None if it has no file), so that an
+        edited plugin is noticed even when its version did not change."""
+        try:
+            spec = importlib.util.find_spec(self.module)
+        except (ImportError, ValueError):
+            return None
+        origin = getattr(spec, "origin", None)
+        if not origin or origin in ("built-in", "frozen"):
+            return None
+        try:
+            with open(origin, "rb") as handle:
+                return hashlib.sha256(handle.read()).hexdigest()
+        except OSError:
+            return None
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-dict form (run.json, resume fingerprints)."""
+        return {"distribution": self.distribution, "version": self.version, "module": self.module}
+
+
 @dataclass(frozen=True)
 class EnvEntry:
     """A registered scenario.
@@ -45,32 +128,48 @@ class EnvEntry:
     Attributes:
         id: versioned id, ``Name-vN`` (changing behaviour bumps N).
         description: one line for ``offbench list``.
-        make: ``make(*, num_envs, seed, split, **overrides) -> EnvBase``.
+        make: ``make(*, num_envs, seed, split, **options) -> EnvBase`` (usually an
+            :class:`~offbench.envs.offload.OffloadEnv`).
+        options: the options ``make`` takes besides ``num_envs``, ``seed`` and ``split``, declared
+            as :class:`~offbench.options.Option` (types, ranges, choices). Declaring them is
+            expected: offbench then checks every ``--env-opt`` before any work starts. Without a
+            declaration they are read off ``make``'s signature (types from the defaults), and a
+            ``make(**options)`` that takes anything is checked by building the env once.
     """
 
     id: str
     description: str
     make: Callable[..., Any]
+    options: Mapping[str, Option] | None = None
 
     def __post_init__(self) -> None:
-        if not _ENV_ID.match(self.id):
-            raise ValueError(f"env id {self.id!r} must look like Name-vN (e.g. Faces-v0)")
+        if not isinstance(self.id, str) or not _ENV_ID.match(self.id):
+            raise RegistrationError(f"env id {self.id!r} must look like Name-vN (e.g. Faces-v0)")
+        if not callable(self.make):
+            raise RegistrationError(f"env {self.id!r}: make must be callable")
+        _check_option_schema(self.id, self.options, env=True)
 
 
 @dataclass
 class BuildContext:
-    """What an algorithm's ``build`` gets to make its policy.
+    """What an algorithm's ``build`` and ``train`` get to make and train a policy.
 
     Attributes:
         env_id: the cell's env id.
-        env: the evaluation env (read its specs and ``observation_names``; do not step it).
-        seed: the cell's seed.
-        config: the algorithm's resolved config (defaults merged with the user's overrides).
-        make_env: ``make_env(split=..., num_envs=..., seed=...)`` builds the same env on another
-            split ("train" or "val"); tuning must use "val", never "test".
-        protocol: the evaluation protocol (an ``EvalProtocol``); tuning sweeps play its budget
+        env: the evaluation env, on the test split (read its specs, ``observation_names`` and
+            ``horizon``; never step it, never tune on it).
+        seed: the cell's seed (the pipeline has also seeded torch's global generator with it).
+        config: the algorithm's resolved config: ``AlgoEntry.defaults``, then the env's
+            ``env_defaults``, then the preset, then the user's options (``--algo-opt``, a grid
+            file's ``[algo_options.<id>]`` and, for learners, the training budget).
+        make_env: ``make_env(split=..., num_envs=..., seed=..., **options)`` builds the cell's
+            scenario (with the cell's options) on another split: ``"val"`` for tuning, ``"train"``
+            for training. Asking for a split the entry did not declare in ``AlgoEntry.splits``
+            fails, and ``"test"`` is never available here.
+        protocol: the evaluation protocol (an ``EvalProtocol``); a tuning sweep plays its budget
             fractions on validation traces.
         progress: whether training may show a progress bar.
+        entry: the algorithm's own registry entry.
     """
 
     env_id: str
@@ -80,6 +179,7 @@ class BuildContext:
     make_env: Callable[..., Any]
     protocol: Any = None
     progress: bool = False
+    entry: Any = None
 
 
 @dataclass(frozen=True)
@@ -89,17 +189,32 @@ class AlgoEntry:
     Attributes:
         id: lower-case id (``all-robot``, ``a2c-lstm``).
         description: one line for ``offbench list``.
-        build: ``build(ctx: BuildContext) -> policy`` (a tensordict module writing ``"action"``).
+        build: ``build(ctx: BuildContext) -> policy``: a tensordict module that reads
+            ``"observation"`` and ``"action_mask"`` and writes ``"action"``, an int64 tensor of
+            shape ``[num_envs]`` with values 0..3. A policy may record what tuning chose as a
+            JSON-serialisable ``policy.tuning`` attribute; run.json stores it.
         train: for learning algorithms, ``train(ctx, policy, run_dir) -> dict`` trains the policy
             in place before evaluation (writing train.csv and weights into ``run_dir``) and returns
             a summary for run.json; None for fixed policies.
-        stochastic: whether its actions are random (then it is reseeded per trial).
+        stochastic: whether its actions are random. A stochastic entry needs ``reseed``.
+        reseed: ``reseed(policy, seed)`` restarts the policy's own random stream; the pipeline
+            calls it before every evaluation trial with a seed derived from the cell's seed.
         privileged: whether it reads the ``"privileged"`` key (only the hindsight oracle may).
         defaults: default config values (overridable from the CLI and grid files).
         env_defaults: per-env overrides of ``defaults`` (``{env_id: {key: value}}``).
         presets: named sets of values selected by the config key ``preset``.
+        options: declarations of the config keys (types, ranges); keys not declared get an option
+            inferred from their default (:func:`~offbench.options.infer_options`).
         wrap_env: ``wrap_env(env, policy) -> env`` adds what the policy needs around the env it
             acts in (e.g. recurrent-state primers); None for policies that need nothing.
+        load: ``load(policy, run_dir) -> dict`` loads the weights ``train`` saved into
+            ``run_dir`` (``offbench evaluate`` uses it); None when the policy has no weights.
+        splits: the splits ``build`` and ``train`` read through ``ctx.make_env`` (besides the test
+            env in ``ctx.env``): ``()`` for none, ``("val",)`` for a policy tuned on validation
+            traces, ``("train",)`` for a learner. They are validated before any work starts and
+            fingerprinted for resume. None (the default for plugins) means train and val.
+        sweep_size: ``sweep_size(config) -> int``: how many candidates the policy's tuning sweep
+            plays; a sweep over 1,000 candidates needs the user's confirmation (``--yes``).
     """
 
     id: str
@@ -107,23 +222,87 @@ class AlgoEntry:
     build: Callable[[BuildContext], Any]
     train: Callable[[BuildContext, Any, Any], dict[str, Any]] | None = None
     stochastic: bool = False
+    reseed: Callable[[Any, int], None] | None = None
     privileged: bool = False
     defaults: dict[str, Any] = field(default_factory=dict)
     env_defaults: dict[str, dict[str, Any]] = field(default_factory=dict)
     presets: dict[str, dict[str, Any]] = field(default_factory=dict)
+    options: Mapping[str, Option] | None = None
     wrap_env: Callable[[Any, Any], Any] | None = None
+    load: Callable[[Any, Any], dict[str, Any]] | None = None
+    splits: tuple[str, ...] | None = None
+    sweep_size: Callable[[dict[str, Any]], int] | None = None
 
     def __post_init__(self) -> None:
-        if not _ALGO_ID.match(self.id):
-            raise ValueError(f"algorithm id {self.id!r} must be lower-case, e.g. all-robot")
+        if not isinstance(self.id, str) or not _ALGO_ID.match(self.id):
+            raise RegistrationError(f"algorithm id {self.id!r} must be lower-case, e.g. all-robot")
+        if not callable(self.build):
+            raise RegistrationError(f"algorithm {self.id!r}: build must be callable")
+        if self.stochastic and self.reseed is None:
+            raise RegistrationError(
+                f"algorithm {self.id!r} is stochastic=True but has no reseed: give "
+                "reseed=lambda policy, seed: ... so that every trial is seeded (results would "
+                "otherwise depend on the process's global random state)"
+            )
+        if self.splits is not None:
+            bad = [s for s in self.splits if s not in ("train", "val")]
+            if bad:
+                raise RegistrationError(
+                    f"algorithm {self.id!r}: splits may name 'train' and 'val' only, got {bad}"
+                )
+            object.__setattr__(self, "splits", tuple(self.splits))
+        _check_option_schema(self.id, self.options, env=False)
+        unknown = sorted(set(self.options or {}) - set(self.defaults))
+        if unknown:
+            raise RegistrationError(
+                f"algorithm {self.id!r} declares options without a default: {', '.join(unknown)}"
+            )
 
     @property
     def learns(self) -> bool:
         """Whether the pipeline trains this policy before evaluating it."""
         return self.train is not None
 
+    @property
+    def used_splits(self) -> tuple[str, ...]:
+        """The splits besides test that the policy reads (``splits``, or train and val)."""
+        return ("train", "val") if self.splits is None else self.splits
+
+    def option_schema(self) -> dict[str, Option]:
+        """Every config key with its declaration (declared ones, the rest inferred)."""
+        schema = infer_options(self.defaults)
+        if "preset" in self.defaults and self.presets:
+            schema["preset"] = Option("str", default=self.defaults["preset"], choices=tuple(sorted(self.presets)))
+        if "frames" in self.defaults:
+            schema["frames"] = Option("int", default=self.defaults["frames"], low=1, doc="training frames")
+        if "time_limit" in self.defaults:
+            schema["time_limit"] = Option(
+                "float", default=self.defaults["time_limit"], low=0.0, low_open=True, nullable=True,
+                doc="training seconds at most (a safety cap)",
+            )
+        schema.update(self.options or {})
+        return schema
+
+
+def _check_option_schema(owner: str, options: Mapping[str, Option] | None, *, env: bool) -> None:
+    if options is None:
+        return
+    for name, option in options.items():
+        if not isinstance(option, Option):
+            raise RegistrationError(f"{owner}: option {name!r} must be an offbench.options.Option")
+    reserved = {"num_envs", "seed", "split"} & set(options)
+    if reserved and env:
+        raise RegistrationError(f"{owner}: {', '.join(sorted(reserved))} are set by offbench, not options")
+
 
 E = TypeVar("E", EnvEntry, AlgoEntry)
+
+
+def _entry_source(ep: EntryPoint) -> EntrySource:
+    dist = getattr(ep, "dist", None)
+    name = getattr(dist, "name", None) or (dist.metadata["Name"] if dist is not None else None)
+    version = getattr(dist, "version", "") if dist is not None else ""
+    return EntrySource(str(name or "unknown"), str(version or ""), ep.module)
 
 
 class Registry(Generic[E]):
@@ -134,61 +313,128 @@ class Registry(Generic[E]):
         self.kind = kind
         self.entry_type = entry_type
         self._entries: dict[str, E] | None = None
+        self._sources: dict[str, EntrySource] = {}
+        self._broken: dict[str, str] = {}
+        self._refused: list[str] = []
         self._local: dict[str, E] = {}
+        self._local_sources: dict[str, EntrySource] = {}
 
+    # ------------------------------------------------------------------ loading
     def _load(self) -> dict[str, E]:
         if self._entries is None:
-            entries: dict[str, E] = {}
-            for ep in sorted(entry_points(group=self.group), key=lambda e: e.name):
-                if ep.name in entries:
-                    # The same distribution can be visible twice (e.g. editable + build dir).
-                    continue
-                obj = ep.load()
-                if not isinstance(obj, self.entry_type):
-                    raise TypeError(
-                        f"entry point {ep.name!r} in group {self.group!r} ({ep.value}) must be an "
-                        f"{self.entry_type.__name__}, got {type(obj).__name__}"
-                    )
-                if obj.id != ep.name:
-                    raise ValueError(
-                        f"entry point {ep.name!r} ({ep.value}) registers an entry with id {obj.id!r}"
-                    )
-                entries[ep.name] = obj
-            self._entries = entries
+            self._scan()
+        assert self._entries is not None
         return {**self._entries, **self._local}
+
+    def _scan(self) -> None:
+        by_name: dict[str, list[tuple[EntryPoint, EntrySource]]] = {}
+        for ep in entry_points(group=self.group):
+            source = _entry_source(ep)
+            candidates = by_name.setdefault(ep.name, [])
+            # The same distribution can be visible twice (an editable install and a build dir).
+            if all(s.distribution != source.distribution for _, s in candidates):
+                candidates.append((ep, source))
+        entries: dict[str, E] = {}
+        sources: dict[str, EntrySource] = {}
+        broken: dict[str, str] = {}
+        refused: list[str] = []
+        for name in sorted(by_name):
+            candidates = sorted(by_name[name], key=lambda c: (not c[1].builtin, c[1].distribution))
+            if len(candidates) > 1:
+                first = candidates[0][1]
+                if first.builtin:
+                    for _, other in candidates[1:]:
+                        refused.append(
+                            f"{self.kind} id {name!r} from {other} clashes with {first}: the plugin's "
+                            "entry is ignored"
+                        )
+                    candidates = candidates[:1]
+                else:
+                    owners = " and ".join(str(s) for _, s in candidates)
+                    broken[name] = f"id {name!r} is registered by both {owners}; uninstall one of them"
+                    continue
+            ep, source = candidates[0]
+            try:
+                obj = ep.load()
+            except Exception as exc:  # a plugin's import error must not block anything else
+                broken[name] = f"cannot load {ep.value} ({source}): {_one_line(exc)}"
+                continue
+            if not isinstance(obj, self.entry_type):
+                broken[name] = (
+                    f"{ep.value} ({source}) must be an {self.entry_type.__name__}, got {type(obj).__name__}"
+                )
+                continue
+            if obj.id != name:
+                broken[name] = f"entry point {name!r} ({ep.value}, {source}) holds an entry with id {obj.id!r}"
+                continue
+            entries[name] = obj
+            sources[name] = source
+        self._entries, self._sources, self._broken, self._refused = entries, sources, broken, refused
 
     def reload(self) -> None:
         """Forget loaded entry points (after installing a plugin in a running process)."""
         self._entries = None
 
-    def register(self, entry: E, *, replace: bool = False) -> E:
-        """Add an entry in this process."""
+    # ------------------------------------------------------------- registration
+    def register(self, entry: E) -> E:
+        """Add an entry in this process.
+
+        Raises:
+            RegistrationError: if it is not an entry of this registry or its id is taken.
+        """
         if not isinstance(entry, self.entry_type):
-            raise TypeError(f"expected an {self.entry_type.__name__}, got {type(entry).__name__}")
-        if entry.id in self._load() and not replace:
-            raise ValueError(f"{self.kind} {entry.id!r} is already registered")
+            raise RegistrationError(f"expected an {self.entry_type.__name__}, got {type(entry).__name__}")
+        entries = self._load()
+        if entry.id in entries or entry.id in self._broken:
+            owner = self.source(entry.id) if entry.id in entries else "a broken entry point"
+            raise RegistrationError(
+                f"{self.kind} id {entry.id!r} from this process clashes with {owner}: it is already registered"
+            )
+        module = getattr(entry.build if isinstance(entry, AlgoEntry) else entry.make, "__module__", "") or ""
         self._local[entry.id] = entry
+        self._local_sources[entry.id] = EntrySource("in-process", "", module)
         return entry
 
     def unregister(self, entry_id: str) -> None:
-        """Remove an entry added with :meth:`register`."""
+        """Remove an entry added with :meth:`register` (entry points cannot be removed)."""
         self._local.pop(entry_id, None)
+        self._local_sources.pop(entry_id, None)
 
+    # ------------------------------------------------------------------ queries
     def ids(self) -> list[str]:
-        """Registered ids, sorted."""
+        """Ids of the working entries, sorted (broken ones are left out: see :meth:`broken`)."""
         return sorted(self._load())
+
+    def broken(self) -> dict[str, str]:
+        """Ids whose entry point could not be used, with the one-line reason."""
+        self._load()
+        return dict(self._broken)
+
+    def refused(self) -> list[str]:
+        """One line per plugin entry that was ignored because a built-in has its id."""
+        self._load()
+        return list(self._refused)
+
+    def source(self, entry_id: str) -> EntrySource:
+        """Where a registered entry comes from."""
+        self.get(entry_id)
+        return self._local_sources.get(entry_id) or self._sources[entry_id]
 
     def get(self, entry_id: str) -> E:
         """The entry of an id.
 
         Raises:
+            BrokenEntryError: for an id whose entry point is broken (the reason in one line).
             UnknownIdError: naming the close matches.
         """
         entries = self._load()
         if entry_id in entries:
             return entries[entry_id]
-        lowered = {k.lower(): k for k in entries}
-        close = difflib.get_close_matches(entry_id.lower(), list(lowered), n=3, cutoff=0.5)
+        if entry_id in self._broken:
+            raise BrokenEntryError(f"{self.kind} {entry_id!r} is broken: {self._broken[entry_id]}")
+        known = list(entries) + list(self._broken)
+        lowered = {k.lower(): k for k in known}
+        close = difflib.get_close_matches(str(entry_id).lower(), list(lowered), n=3, cutoff=0.5)
         close = [lowered[c] for c in close]
         hint = f"; did you mean {', '.join(close)}?" if close else ""
         raise UnknownIdError(
@@ -196,7 +442,7 @@ class Registry(Generic[E]):
         )
 
     def entries(self) -> list[E]:
-        """All entries, sorted by id."""
+        """All working entries, sorted by id."""
         entries = self._load()
         return [entries[k] for k in sorted(entries)]
 
@@ -205,11 +451,20 @@ env_registry: Registry[EnvEntry] = Registry(ENV_GROUP, "env", EnvEntry)
 algo_registry: Registry[AlgoEntry] = Registry(ALGO_GROUP, "algorithm", AlgoEntry)
 
 
-def register_env(entry: EnvEntry, *, replace: bool = False) -> EnvEntry:
-    """Register an env in this process (plugins use the ``offbench.envs`` entry points)."""
-    return env_registry.register(entry, replace=replace)
+def register_env(entry: EnvEntry) -> EnvEntry:
+    """Register an env in this process (plugins use the ``offbench.envs`` entry points).
+
+    Raises:
+        RegistrationError: if the id is already registered.
+    """
+    return env_registry.register(entry)
 
 
-def register_algorithm(entry: AlgoEntry, *, replace: bool = False) -> AlgoEntry:
-    """Register an algorithm in this process (plugins use ``offbench.algorithms``)."""
-    return algo_registry.register(entry, replace=replace)
+def register_algorithm(entry: AlgoEntry) -> AlgoEntry:
+    """Register an algorithm in this process (plugins use ``offbench.algorithms``).
+
+    Raises:
+        RegistrationError: if the id is already registered (``all-robot`` and ``oracle``, the
+            references of the score, always are).
+    """
+    return algo_registry.register(entry)

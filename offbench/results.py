@@ -9,13 +9,14 @@ the cell in progress and a rerun can tell finished cells from the rest.
 from __future__ import annotations
 
 import json
-import os
 import platform
 import subprocess
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
+
+from .atomic import atomic_write, atomic_write_json, atomic_write_text
 
 __all__ = [
     "atomic_write_text",
@@ -36,33 +37,9 @@ class ResultsError(ValueError):
     """A results directory that cannot be read (the message says why)."""
 
 
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write text to ``path`` through a temporary file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    tmp.write_text(text)
-    tmp.replace(path)
-    return path
-
-
-def atomic_write_json(path: str | Path, obj: Any) -> Path:
-    """Write ``obj`` as indented JSON, atomically."""
-    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
-
-
 def atomic_write_parquet(path: str | Path, frame: pd.DataFrame) -> Path:
     """Write a frame as Parquet, atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    frame.to_parquet(tmp, index=False)
-    tmp.replace(path)
-    return path
+    return atomic_write(path, lambda tmp: frame.to_parquet(tmp, index=False))
 
 
 def read_run(run_dir: str | Path) -> dict[str, Any] | None:
