@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import difflib
 import math
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 __all__ = ["Option", "OptionError", "KINDS", "validate_options", "infer_options", "check_value"]
@@ -63,6 +63,9 @@ class Option:
         length: exact length of a list value.
         min_length: smallest length of a list value (default 1: empty lists are refused).
         unique: list elements must be distinct.
+        validator: ``validator(value) -> value`` runs after the kind and range checks, for rules
+            they cannot say (a link model's parameters, a path's placeholders); it returns the
+            normalised value or raises ``ValueError`` with a message naming the problem.
     """
 
     kind: str
@@ -78,6 +81,7 @@ class Option:
     length: int | None = None
     min_length: int = 1
     unique: bool = False
+    validator: Callable[[Any], Any] | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -130,6 +134,17 @@ class Option:
             if self.nullable:
                 return None
             raise OptionError(f"option {name!r} must be {self.describe_range()}, got nothing")
+        value = self._check_kind(name, value)
+        if self.validator is not None:
+            try:
+                value = self.validator(value)
+            except OptionError:
+                raise
+            except (TypeError, ValueError) as exc:
+                raise OptionError(f"option {name!r}: {exc}") from None
+        return value
+
+    def _check_kind(self, name: str, value: Any) -> Any:
         element = self.element_kind
         if element is None:
             return self._check_scalar(name, value, self.kind)
