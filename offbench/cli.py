@@ -298,6 +298,8 @@ def _parser() -> argparse.ArgumentParser:
     export.add_argument("--out", required=True, help="output .parquet file")
     export.add_argument("--env-opt", action="append", metavar="KEY=VALUE", help="env option")
     export.set_defaults(func=_cmd_traces_export)
+    from .envs.video.builder import register_cli as register_video_cli
+    register_video_cli(traces_sub)
 
     report = sub.add_parser(
         "report",

@@ -1,0 +1,225 @@
+"""Run every model on every frame of a clip: the expensive half of a bank build (``video`` extra).
+
+:func:`analyse_clip` decodes a clip with OpenCV (``cv2.VideoCapture``; its wheel bundles FFmpeg)
+and returns one row per frame: the robot's, the trigger's, the cloud's and the voters' face counts
+and best scores, per-model wall times, the free input features, the JPEG size the robot would
+upload, and a small grey thumbnail (kept only in the build cache, never in a bank) from which
+frame differences and the embedding are computed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from .clips import Clip
+from .detectors import (
+    DlibCnnCloud,
+    DlibHogVoter,
+    FaceDetector,
+    HaarRobot,
+    HaarTrigger,
+    YuNetVoter,
+    require_cv2,
+    to_working_frame,
+)
+from .frames import box_height_fraction, brightness, sharpness, thumbnail
+
+__all__ = ["Models", "default_models", "decode_frames", "analyse_clip", "JPEG_QUALITY", "ANALYSIS_VERSION"]
+
+#: JPEG quality of the frame a cloud query uploads (its size is the query's payload).
+JPEG_QUALITY = 90
+#: Bumped whenever a per-frame measurement changes, so that stale build caches are not reused.
+ANALYSIS_VERSION = 1
+# The trigger's evidence (merged raw detections, 0..~30) mapped to [0, 1): a box merged from four
+# raw detections, OpenCV's usual acceptance level, gives 0.63.
+_TRIGGER_SCALE = 4.0
+
+
+class Models:
+    """The detectors a build runs, by role.
+
+    Args:
+        robot: the on-board model.
+        trigger: the free always-on pass (features).
+        cloud: the cloud model.
+        voters: detectors that vote on the ground truth besides the cloud model.
+    """
+
+    def __init__(self, robot: FaceDetector, trigger: FaceDetector, cloud: FaceDetector, voters: list[FaceDetector]):
+        self.robot = robot
+        self.trigger = trigger
+        self.cloud = cloud
+        self.voters = list(voters)
+
+    @property
+    def voter_names(self) -> list[str]:
+        """Names of every ground-truth voter: the cloud model first."""
+        return [self.cloud.name] + [v.name for v in self.voters]
+
+    def describe(self) -> dict[str, Any]:
+        """Every model's description (versions, files, licences), by role."""
+        return {
+            "robot": self.robot.describe(),
+            "trigger": self.trigger.describe(),
+            "cloud": self.cloud.describe(),
+            "voters": [v.describe() for v in self.voters],
+        }
+
+
+def default_models() -> Models:
+    """Haar robot and trigger, dlib CNN cloud, dlib HOG and YuNet voters."""
+    return Models(HaarRobot(), HaarTrigger(), DlibCnnCloud(), [DlibHogVoter(), YuNetVoter()])
+
+
+def decode_frames(path: str | Path, max_frames: int | None = None):
+    """Yield the BGR ``uint8`` frames of a video file in order.
+
+    Raises:
+        ValueError: if OpenCV cannot open the file or it has no frame.
+    """
+    cv2 = require_cv2()
+    capture = cv2.VideoCapture(str(path))
+    if not capture.isOpened():
+        raise ValueError(f"OpenCV cannot open the video {path}")
+    count = 0
+    try:
+        while max_frames is None or count < max_frames:
+            ok, frame = capture.read()
+            if not ok:
+                break
+            count += 1
+            yield frame
+    finally:
+        capture.release()
+    if count == 0:
+        raise ValueError(f"the video {path} has no decodable frame")
+
+
+def _fps(path: Path) -> float:
+    cv2 = require_cv2()
+    capture = cv2.VideoCapture(str(path))
+    try:
+        fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0)
+    finally:
+        capture.release()
+    return fps if math.isfinite(fps) and fps > 0 else 0.0
+
+
+def analyse_clip(
+    clip: Clip,
+    models: Models,
+    *,
+    progress: Callable[[str, int], None] | None = None,
+) -> pd.DataFrame:
+    """One row per frame of ``clip`` with every model's output and the input features.
+
+    Columns: ``clip, frame, width, height, payload_bytes``; per model ``<name>_count``,
+    ``<name>_score`` (best box score, 0 without a box) and ``<name>_ms``; ``robot_box`` (tallest
+    robot box over the frame height); the features ``sharpness``, ``brightness``,
+    ``trigger_conf``, ``trigger_box``; ``thumb`` (the grey thumbnail as bytes) and
+    ``boxes`` (JSON of every model's boxes, for reviewing disputed frames).
+
+    Args:
+        clip: the clip to analyse.
+        models: the detectors to run.
+        progress: called as ``progress(clip_name, frames_done)`` every 25 frames.
+    """
+    cv2 = require_cv2()
+    rows: list[dict[str, Any]] = []
+    for index, frame in enumerate(decode_frames(clip.path, clip.max_frames)):
+        work = to_working_frame(frame)
+        gray = cv2.cvtColor(work, cv2.COLOR_BGR2GRAY)
+        ok, jpeg = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        if not ok:
+            raise ValueError(f"OpenCV could not encode frame {index} of {clip.name} as JPEG")
+        row: dict[str, Any] = {
+            "clip": clip.name,
+            "frame": index,
+            "width": int(frame.shape[1]),
+            "height": int(frame.shape[0]),
+            "payload_bytes": int(jpeg.size),
+            "sharpness": sharpness(gray),
+            "brightness": brightness(gray),
+        }
+        boxes: dict[str, list[list[float]]] = {}
+        for model in (models.robot, models.trigger, models.cloud, *models.voters):
+            found = model.detect(work)
+            row[f"{model.name}_count"] = found.count
+            row[f"{model.name}_score"] = found.best_score
+            row[f"{model.name}_ms"] = 1000.0 * found.seconds
+            boxes[model.name] = np.round(found.boxes, 1).tolist()
+            if model is models.trigger:
+                row["trigger_conf"] = 1.0 - math.exp(-found.best_score / _TRIGGER_SCALE)
+                row["trigger_box"] = box_height_fraction(found.boxes, work.shape[0])
+            if model is models.robot:
+                row["robot_box"] = box_height_fraction(found.boxes, work.shape[0])
+        row["thumb"] = np.clip(np.rint(thumbnail(gray)), 0, 255).astype(np.uint8).tobytes()
+        row["boxes"] = json.dumps(boxes)
+        rows.append(row)
+        if progress is not None and (index + 1) % 25 == 0:
+            progress(clip.name, index + 1)
+    table = pd.DataFrame(rows)
+    table.attrs["fps"] = _fps(clip.path)
+    return table
+
+
+def _file_digest(path: Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def analyse_clip_cached(
+    clip: Clip,
+    models: Models,
+    cache_dir: str | Path | None,
+    *,
+    progress: Callable[[str, int], None] | None = None,
+) -> pd.DataFrame:
+    """:func:`analyse_clip`, reusing a cached table of the same clip file, frame cap and models.
+
+    The cache file's name holds the clip file's SHA-256, the frame cap and
+    :data:`ANALYSIS_VERSION`; its metadata holds the models' descriptions, which must match.
+    """
+    if cache_dir is None:
+        return analyse_clip(clip, models, progress=progress)
+    from ...atomic import atomic_write
+
+    cache_dir = Path(cache_dir)
+    key = f"{clip.name}-{_file_digest(clip.path)[:16]}-{clip.max_frames or 'all'}-a{ANALYSIS_VERSION}"
+    path = cache_dir / f"{key}.parquet"
+    described = json.dumps(models.describe(), sort_keys=True)
+    if path.exists():
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(path)
+        meta = table.schema.metadata or {}
+        if meta.get(b"models") == described.encode():
+            frame = table.to_pandas()
+            frame.attrs["fps"] = float(meta.get(b"fps", b"0"))
+            return frame
+    frame = analyse_clip(clip, models, progress=progress)
+
+    def write(tmp: Path) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        table = pa.Table.from_pandas(frame, preserve_index=False)
+        meta = dict(table.schema.metadata or {})
+        meta[b"models"] = described.encode()
+        meta[b"fps"] = str(frame.attrs.get("fps", 0.0)).encode()
+        pq.write_table(table.replace_schema_metadata(meta), tmp)
+
+    atomic_write(path, write)
+    return frame
