@@ -78,11 +78,14 @@ def default_models() -> Models:
     return Models(HaarRobot(), HaarTrigger(), DlibCnnCloud(), [DlibHogVoter(), YuNetVoter()])
 
 
-def decode_frames(path: str | Path, max_frames: int | None = None):
-    """Yield the BGR ``uint8`` frames of a video file in order.
+def decode_frames(path: str | Path, max_frames: int | None = None, first_frame: int = 0):
+    """Yield the BGR ``uint8`` frames of a video file in order, from ``first_frame`` on.
+
+    Frames before ``first_frame`` are decoded and dropped (seeking is not frame-exact in every
+    container).
 
     Raises:
-        ValueError: if OpenCV cannot open the file or it has no frame.
+        ValueError: if OpenCV cannot open the file or it has no frame there.
     """
     cv2 = require_cv2()
     capture = cv2.VideoCapture(str(path))
@@ -90,6 +93,9 @@ def decode_frames(path: str | Path, max_frames: int | None = None):
         raise ValueError(f"OpenCV cannot open the video {path}")
     count = 0
     try:
+        for _ in range(first_frame):
+            if not capture.grab():
+                break
         while max_frames is None or count < max_frames:
             ok, frame = capture.read()
             if not ok:
@@ -133,7 +139,7 @@ def analyse_clip(
     """
     cv2 = require_cv2()
     rows: list[dict[str, Any]] = []
-    for index, frame in enumerate(decode_frames(clip.path, clip.max_frames)):
+    for index, frame in enumerate(decode_frames(clip.path, clip.max_frames, clip.first_frame), start=clip.first_frame):
         work = to_working_frame(frame)
         gray = cv2.cvtColor(work, cv2.COLOR_BGR2GRAY)
         ok, jpeg = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
@@ -163,8 +169,8 @@ def analyse_clip(
         row["thumb"] = np.clip(np.rint(thumbnail(gray)), 0, 255).astype(np.uint8).tobytes()
         row["boxes"] = json.dumps(boxes)
         rows.append(row)
-        if progress is not None and (index + 1) % 25 == 0:
-            progress(clip.name, index + 1)
+        if progress is not None and len(rows) % 25 == 0:
+            progress(clip.name, len(rows))
     table = pd.DataFrame(rows)
     table.attrs["fps"] = _fps(clip.path)
     return table
@@ -194,11 +200,7 @@ def analyse_clip_cached(
     """
     if cache_dir is None:
         return analyse_clip(clip, models, progress=progress)
-    from ...atomic import atomic_write
-
-    cache_dir = Path(cache_dir)
-    key = f"{clip.name}-{_file_digest(clip.path)[:16]}-{clip.max_frames or 'all'}-a{ANALYSIS_VERSION}"
-    path = cache_dir / f"{key}.parquet"
+    path = _cache_path(clip, cache_dir)
     described = json.dumps(models.describe(), sort_keys=True)
     if path.exists():
         import pyarrow.parquet as pq
@@ -210,6 +212,21 @@ def analyse_clip_cached(
             frame.attrs["fps"] = float(meta.get(b"fps", b"0"))
             return frame
     frame = analyse_clip(clip, models, progress=progress)
+    write_cache(clip, models, cache_dir, frame)
+    return frame
+
+
+def _cache_path(clip: Clip, cache_dir: str | Path) -> Path:
+    frames = f"{clip.first_frame}+{clip.max_frames or 'all'}"
+    key = f"{clip.name}-{_file_digest(clip.path)[:16]}-{frames}-a{ANALYSIS_VERSION}"
+    return Path(cache_dir) / f"{key}.parquet"
+
+
+def write_cache(clip: Clip, models: Models, cache_dir: str | Path, frame: pd.DataFrame) -> Path:
+    """Keep a clip's frames table in the build cache (what :func:`analyse_clip_cached` reads)."""
+    from ...atomic import atomic_write
+
+    described = json.dumps(models.describe(), sort_keys=True)
 
     def write(tmp: Path) -> None:
         import pyarrow as pa
@@ -221,5 +238,4 @@ def analyse_clip_cached(
         meta[b"fps"] = str(frame.attrs.get("fps", 0.0)).encode()
         pq.write_table(table.replace_schema_metadata(meta), tmp)
 
-    atomic_write(path, write)
-    return frame
+    return atomic_write(_cache_path(clip, cache_dir), write)

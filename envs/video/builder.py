@@ -214,7 +214,11 @@ def build_video_bank(
         "contents": "derived numbers only (detector outputs, features, an 8-d embedding of a 32x24 "
         "thumbnail); no pixels",
         "clips": [
-            {**c.to_dict(), "fps": fps[c.name], "frame_range": [0, int((frames["clip"] == c.name).sum()) - 1]}
+            {
+                **c.to_dict(),
+                "fps": fps[c.name],
+                "frame_range": [c.first_frame, c.first_frame + int((frames["clip"] == c.name).sum()) - 1],
+            }
             for c in clips
         ],
         "models": models.describe(),
@@ -279,13 +283,32 @@ def _segment(text: str) -> tuple[int, int]:
     return low, high
 
 
+def _clip_weights(text: str | None) -> dict[str, float] | None:
+    if not text:
+        return None
+    weights = {}
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        try:
+            weights[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            raise VideoBuildError(f"--clip-weights must look like NAME=WEIGHT,... (e.g. carphone=2,vtest=1), got {text!r}")
+    return weights
+
+
 def _cmd_build_video(args: Any) -> int:
     from .bank import SplitLayout, TraceCutting
 
     try:
         layout = SplitLayout(block=args.block, guard=args.guard)
         cutting = TraceCutting(
-            horizon=args.horizon, sizes=_split_sizes(args), segment=_segment(args.segment), seed=args.seed
+            horizon=args.horizon,
+            sizes=_split_sizes(args),
+            segment=_segment(args.segment),
+            clip_weights=_clip_weights(args.clip_weights),
+            seed=args.seed,
         )
     except VideoBuildError:
         raise
@@ -330,6 +353,7 @@ def register_cli(subparsers: Any) -> Any:
     parser.add_argument("--seed", type=int, default=0, help="seed of the trace cutting (default: 0)")
     parser.add_argument("--horizon", type=int, default=80, help="steps per trace T (default: 80)")
     parser.add_argument("--segment", default="8,24", help="shortest,longest run of frames in a trace (default: 8,24)")
+    parser.add_argument("--clip-weights", metavar="NAME=W,...", help="relative chance of each clip per segment (default: equal)")
     parser.add_argument("--block", type=int, default=30, help="frames per split block (default: 30)")
     parser.add_argument("--guard", type=int, default=3, help="frames dropped at both ends of a block (default: 3)")
     parser.add_argument("--train", type=int, help="training traces (default: 300)")

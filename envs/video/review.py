@@ -50,7 +50,7 @@ def _tile(frame: np.ndarray, boxes: dict[str, list[list[float]]], caption: str) 
 
 
 def write_review_sheets(frames: pd.DataFrame, clips: list[Clip], out_dir: str | Path, voters: list[str]) -> list[Path]:
-    """Write PNG contact sheets of the given frames.
+    """Write PNG contact sheets of the given frames (boxes: green CNN, blue HOG, magenta YuNet, red Haar).
 
     Args:
         frames: rows with ``clip``, ``frame``, ``boxes`` (JSON) and ``<voter>_count``.
@@ -69,13 +69,12 @@ def write_review_sheets(frames: pd.DataFrame, clips: list[Clip], out_dir: str | 
         wanted = {int(r.frame): r for r in rows.itertuples(index=False)}
         clip = by_name[str(clip_name)]
         tiles = []
-        for index, frame in enumerate(decode_frames(clip.path, clip.max_frames)):
+        for index, frame in enumerate(decode_frames(clip.path, clip.max_frames, clip.first_frame), start=clip.first_frame):
             row = wanted.get(index)
             if row is None:
                 continue
-            votes = " ".join(f"{v}={int(getattr(row, f'{v}_count'))}" for v in voters)
-            robot = int(getattr(row, "haar_count", -1))
-            tiles.append(_tile(frame, json.loads(row.boxes), f"{clip_name} #{index}  {votes}  haar={robot}"))
+            votes = " ".join(f"{v.removeprefix('dlib_')}={int(getattr(row, f'{v}_count'))}" for v in voters)
+            tiles.append(_tile(frame, json.loads(row.boxes), f"{clip_name} #{index}  {votes}"))
         for sheet, start in enumerate(range(0, len(tiles), _PER_SHEET)):
             chunk = tiles[start : start + _PER_SHEET]
             height = max(t.shape[0] for t in chunk)
