@@ -30,8 +30,9 @@ def main() -> None:
     import cv2
     import torch
 
+    from offbench.envs.video.bank import TraceCutting
     from offbench.envs.video.builder import build_video_bank
-    from offbench.envs.video.clips import DEFAULT_CLIPS
+    from offbench.envs.video.clips import DEFAULT_CLIP_WEIGHTS, DEFAULT_CLIPS
     from offbench.envs.video.scenario import default_bank_path, load_bank
 
     cv2.setNumThreads(1)
@@ -39,7 +40,13 @@ def main() -> None:
     before = reference_ms()
     with tempfile.TemporaryDirectory() as tmp:
         started = time.perf_counter()
-        report = build_video_bank(DEFAULT_CLIPS, labels=labels, out=Path(tmp) / "bank.parquet", cache_dir=args.cache_dir)
+        report = build_video_bank(
+            DEFAULT_CLIPS,
+            labels=labels,
+            out=Path(tmp) / "bank.parquet",
+            cache_dir=args.cache_dir,
+            cutting=TraceCutting(clip_weights=DEFAULT_CLIP_WEIGHTS),
+        )
         total = time.perf_counter() - started
         analysis = sum(report.analysis_seconds.values())
         shipped = load_bank()

@@ -7,7 +7,7 @@ bank in offbench's traces format with its provenance: the clips and frame ranges
 the version and file digest of every model, the licence of every input. The shipped bank of
 ``Video-v0`` is exactly::
 
-    offbench traces build-video carphone bikes bigbuckbunny vtest \\
+    offbench traces build-video carphone bikes bigbuckbunny vtest --clip-weights carphone=2 \\
         --labels envs/video/data/hand_labels.csv --out envs/video/data/video_v0.parquet
 
 :func:`register_cli` adds that subcommand to the ``offbench traces`` parser.

@@ -13,7 +13,7 @@ import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["Clip", "BUNDLED_CLIPS", "DEFAULT_CLIPS", "ClipNotFound", "bundled_clip", "user_clip", "resolve_clip"]
+__all__ = ["Clip", "BUNDLED_CLIPS", "DEFAULT_CLIPS", "DEFAULT_CLIP_WEIGHTS", "ClipNotFound", "bundled_clip", "user_clip", "resolve_clip"]
 
 _OPENCV_DOC = Path("/usr/share/doc/opencv-doc/examples/data")
 
@@ -106,6 +106,9 @@ _CATALOGUE: dict[str, dict[str, object]] = {
 BUNDLED_CLIPS = tuple(_CATALOGUE)
 #: Clips of the default bank (``Video-v0``).
 DEFAULT_CLIPS = ("carphone", "bikes", "bigbuckbunny", "vtest")
+#: Segment weights of the default bank: carphone (the only clip with a face in every frame) twice
+#: as often as the others, so that about 40% of the steps show a face (28% with equal weights).
+DEFAULT_CLIP_WEIGHTS = {"carphone": 2.0}
 
 
 def bundled_clip(name: str) -> Clip:
