@@ -62,7 +62,8 @@ def main() -> None:
     print("| --- | --- |")
     for clip, seconds in report.analysis_seconds.items():
         frames = int((report.frames["clip"] == clip).sum())
-        print(f"| models on {clip} ({frames} frames) | {seconds:.1f} |")
+        where = " (read from the cache)" if args.cache_dir else ""
+        print(f"| models on {clip} ({frames} frames){where} | {seconds:.1f} |")
     print(f"| cutting, calibration, embedding, writing | {total - analysis:.1f} |")
     print(f"| whole build | {total:.1f} |")
     print(f"identical to the shipped bank: {same}")
