@@ -9,10 +9,9 @@ The Python entry points most users need::
 
 from __future__ import annotations
 
-import inspect
-from typing import Any
-
+from .building import make_env
 from .registry import (
+    SPLITS,
     AlgoEntry,
     BuildContext,
     EnvEntry,
@@ -35,43 +34,9 @@ __all__ = [
     "UnknownIdError",
     "register_env",
     "register_algorithm",
+    "SPLITS",
     "__version__",
 ]
-
-SPLITS = ("train", "val", "test")
-
-
-def make_env(env_id: str, *, num_envs: int = 1, seed: int = 0, split: str = "test", **overrides: Any):
-    """Build a registered env.
-
-    Args:
-        env_id: a registered id such as ``"Faces-v0"`` (see :func:`list_envs`).
-        num_envs: batch size of the env.
-        seed: seed of the env's own generator (resets).
-        split: which traces to replay: ``"train"``, ``"val"`` (for tuning) or ``"test"``.
-        **overrides: scenario parameters (``reward="paper-text"``, ``traces="my.parquet"``, ...).
-
-    Returns:
-        A TorchRL ``EnvBase`` with ``batch_size=[num_envs]``.
-
-    Raises:
-        UnknownIdError: for an id that is not registered (the message lists close matches).
-        ValueError: for a bad split or an override the scenario does not take.
-    """
-    entry = env_registry.get(env_id)
-    if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
-    params = inspect.signature(entry.make).parameters
-    if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        unknown = sorted(set(overrides) - set(params))
-        if unknown:
-            known = sorted(k for k in params if k not in ("num_envs", "seed", "split"))
-            raise ValueError(
-                f"{env_id} does not take the option(s) {', '.join(unknown)}; "
-                f"it takes: {', '.join(known)}"
-            )
-    return entry.make(num_envs=num_envs, seed=seed, split=split, **overrides)
-
 
 def list_envs() -> list[str]:
     """Ids of every registered env."""

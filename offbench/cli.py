@@ -1,12 +1,14 @@
-"""The ``offbench`` command line: run grids, list the registries, export traces.
+"""The ``offbench`` command line: run grids, list the registries, export traces, report.
 
-Exit status: 0 on success, 1 when some cells failed (the others are kept), 2 on bad input (with a
-one-line reason, before any work starts).
+Exit status: 0 on success, 1 when some cells failed (the others are kept) or a re-evaluation
+differs, 2 on bad input: one line on stderr, before any work starts, never a traceback (``--debug``
+shows it).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 import tomllib
@@ -16,12 +18,14 @@ from typing import Any, Sequence
 __all__ = ["main"]
 
 
-class _BadInput(Exception):
+class BadInput(ValueError):
     """Raised for user errors; main() prints the message and exits 2."""
 
 
-def _parse_value(text: str) -> Any:
-    """A TOML scalar or list (``0.5``, ``true``, ``[1, 2]``), else the text itself."""
+def _parse_value(text: str, what: str) -> Any:
+    """A TOML value (``0.5``, ``true``, ``[1, 2]``, ``{name = "markov"}``), else the text itself."""
+    if not text.strip():
+        raise BadInput(f"{what} has no value")
     try:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
@@ -32,84 +36,112 @@ def _parse_options(items: Sequence[str] | None, what: str) -> dict[str, Any]:
     options: dict[str, Any] = {}
     for item in items or []:
         if "=" not in item:
-            raise _BadInput(f"{what} {item!r} must look like key=value")
+            raise BadInput(f"{what} {item!r} must look like key=value")
         key, value = item.split("=", 1)
-        options[key.strip()] = _parse_value(value.strip())
+        key = key.strip()
+        if not key:
+            raise BadInput(f"{what} {item!r} has no key")
+        if key in options:
+            raise BadInput(f"{what} sets {key!r} twice")
+        options[key] = _parse_value(value.strip(), f"{what} {key}=")
     return options
 
 
 def _parse_list(text: str | None, kind: type, what: str) -> list | None:
     if text is None:
         return None
+    parts = [v.strip() for v in text.split(",")]
+    if not any(parts):
+        raise BadInput(f"{what} is empty")
+    if not all(parts):
+        raise BadInput(f"{what} has an empty item: {text!r}")
     try:
-        values = [kind(v.strip()) for v in text.split(",") if v.strip()]
+        values = [kind(v) for v in parts]
     except ValueError:
-        raise _BadInput(f"{what} must be a comma-separated list of {kind.__name__}s, got {text!r}") from None
-    if not values:
-        raise _BadInput(f"{what} is empty")
+        raise BadInput(f"{what} must be a comma-separated list of {kind.__name__}s, got {text!r}") from None
+    seen = set()
+    for v in values:
+        if v in seen:
+            raise BadInput(f"{what} lists {v} twice")
+        seen.add(v)
     return values
 
 
 # ----------------------------------------------------------------------------- run
-def _build_grid(args: argparse.Namespace):
-    from .evaluation import EvalProtocol
-    from .grid import QUICK_TRAIN, Grid, load_grid
-
-    grid = load_grid(args.grid) if args.grid else Grid(seeds=[0, 1, 2], train=dict(QUICK_TRAIN))
-    if args.env:
-        grid.envs = _parse_list(args.env, str, "--env")
-    if args.algo:
-        grid.algos = _parse_list(args.algo, str, "--algo")
-    if args.seeds:
-        grid.seeds = _parse_list(args.seeds, int, "--seeds")
-    if args.out:
-        grid.out = args.out
-    if args.workers is not None:
-        if args.workers < 1:
-            raise _BadInput("--workers must be >= 1")
-        grid.workers = args.workers
-    protocol = {}
-    if args.budget_fracs:
-        protocol["budget_fracs"] = tuple(_parse_list(args.budget_fracs, float, "--budget-fracs"))
-    if args.trials is not None:
-        protocol["trials"] = args.trials
-    if args.num_traces is not None:
-        protocol["num_traces"] = args.num_traces
-    if protocol:
-        grid.protocol = EvalProtocol.from_config(grid.protocol.to_dict(), **protocol)
-    if args.frames is not None:
-        if args.frames < 1:
-            raise _BadInput("--frames must be >= 1")
-        grid.train["frames"] = args.frames
+def _grid_arguments(args: argparse.Namespace) -> dict[str, Any]:
+    """The keyword arguments of :func:`offbench.api.make_grid` that the flags give."""
+    kwargs: dict[str, Any] = {}
+    if args.env is not None:
+        kwargs["envs"] = _parse_list(args.env, str, "--env")
+    if args.algo is not None:
+        kwargs["algos"] = _parse_list(args.algo, str, "--algo")
+    if args.seeds is not None:
+        seeds = _parse_list(args.seeds, int, "--seeds")
+        if any(s < 0 for s in seeds):
+            raise BadInput("--seeds must be non-negative")
+        kwargs["seeds"] = seeds
+    if args.out is not None:
+        if not args.out.strip():
+            raise BadInput("--out is empty")
+        kwargs["out"] = args.out
+    for name in ("workers", "num_traces", "trials", "frames"):
+        value = getattr(args, name)
+        if value is not None:
+            if value < 1:
+                raise BadInput(f"--{name.replace('_', '-')} must be >= 1")
+            kwargs[name] = value
+    if args.budget_fracs is not None:
+        kwargs["budget_fracs"] = _parse_list(args.budget_fracs, float, "--budget-fracs")
     if args.time_limit is not None:
-        if args.time_limit <= 0:
-            raise _BadInput("--time-limit must be > 0 seconds")
-        grid.train["time_limit"] = args.time_limit
-    grid.env_options.update(_parse_options(args.env_opt, "--env-opt"))
+        if not (args.time_limit > 0 and args.time_limit != float("inf")):
+            raise BadInput(f"--time-limit must be a finite number of seconds > 0, got {args.time_limit}")
+        kwargs["time_limit"] = args.time_limit
+    if args.quick:
+        kwargs["quick"] = True
+    env_options = _parse_options(args.env_opt, "--env-opt")
+    if env_options:
+        kwargs["env_options"] = env_options
+    algo_options: dict[str, dict[str, Any]] = {}
     for key, value in _parse_options(args.algo_opt, "--algo-opt").items():
-        if "." not in key:
-            raise _BadInput(f"--algo-opt {key!r} must look like ALGO.key=value")
+        if "." not in key or not all(key.split(".", 1)):
+            raise BadInput(f"--algo-opt {key!r} must look like ALGO.key=value")
         algo, name = key.split(".", 1)
-        grid.algo_options.setdefault(algo, {})[name] = value
-    return grid
+        algo_options.setdefault(algo, {})[name] = value
+    if algo_options:
+        kwargs["algo_options"] = algo_options
+    return kwargs
 
 
-def _print_summary(console, out_dir: Path, requested: set[str]) -> None:
+def _print_summary(console, result, requested: set[str]) -> None:
     from rich.table import Table
 
-    from .results import load_episodes
     from .scores import summary_table
 
-    episodes, _ = load_episodes(out_dir)
-    table = summary_table(episodes)
-    for (env_id, env_config), rows in table.groupby(["env_id", "env_config"], sort=False):
-        title = env_id + (f" {env_config}" if env_config else "")
+    if result.episodes.empty:
+        console.print("no summary: no cell finished")
+        return
+    try:
+        table = summary_table(result.episodes)
+    except ValueError as exc:
+        console.print(f"no summary: {exc}")
+        return
+    budgets = _training_budgets(result)
+    keys = [k for k in ("env_id", "env_config", "protocol") if k in table.columns]
+    for key, rows in table.groupby(keys, sort=False):
+        key = key if isinstance(key, tuple) else (key,)
+        title = " ".join(str(k) for k in key if k)
         view = Table(title=f"{title}  (score: 0 = all-robot, 1 = hindsight oracle, paired per episode)")
-        for name in ("policy", "seeds", "episodes", "mean return", "median return", "score", "cloud queries/ep", "accuracy"):
-            view.add_column(name, justify="left" if name == "policy" else "right")
+        names = ["policy", "seeds", "episodes", "mean return", "median return", "score", "cloud queries/ep", "accuracy"]
+        if budgets:
+            names.append("training")
+        for name in names:
+            view.add_column(name, justify="left" if name in ("policy", "training") else "right")
         for row in rows.itertuples(index=False):
             label = row.algo if row.algo in requested else f"{row.algo} (reference)"
-            view.add_row(
+            masked = getattr(row, "masked_actions", 0) or 0
+            if masked > 0:
+                label += f" [{masked:.1f} masked actions/ep]"
+            cells = [
                 label,
                 str(row.seeds),
                 str(row.episodes),
@@ -118,66 +150,101 @@ def _print_summary(console, out_dir: Path, requested: set[str]) -> None:
                 f"{row.score:.3f}",
                 f"{row.cloud_queries:.1f}",
                 f"{row.accuracy:.3f}",
-            )
+            ]
+            if budgets:
+                cells.append(budgets.get((row.env_id, row.algo), ""))
+            view.add_row(*cells)
         console.print(view)
+        flagged = [r.algo for r in rows.itertuples(index=False) if (getattr(r, "masked_actions", 0) or 0) > 0]
+        if flagged:
+            console.print(
+                f"  {', '.join(flagged)} took masked actions (executed as docs/dynamics.md defines; "
+                "a reuse of an empty cache outputs no prediction)"
+            )
+
+
+def _training_budgets(result) -> dict[tuple[str, str], str]:
+    """``{(env, algo): "250,000 frames (quick)"}`` for the learned cells of a run."""
+    from .results import read_run
+
+    out: dict[tuple[str, str], set[str]] = {}
+    for outcome in result.outcomes:
+        if outcome.status not in ("ok", "skipped"):
+            continue
+        run = read_run(outcome.run_dir) or {}
+        train = run.get("train")
+        if not isinstance(train, dict):
+            continue
+        budget = run.get("train_budget") or {}
+        text = f"{int(train.get('frames', 0)):,} frames ({budget.get('name', 'unknown')} budget)"
+        if train.get("time_limit_hit"):
+            text += ", stopped by the time limit"
+        out.setdefault((outcome.cell.env_id, outcome.cell.algo), set()).add(text)
+    return {k: "; ".join(sorted(v)) for k, v in out.items()}
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from .pipeline import run_grid, validate_cells
-    from .registry import algo_registry
+    from . import api
+    from .registry import algo_registry, env_registry
 
     # Logs and CI have no terminal width; a fixed one keeps the table readable there.
     console = Console(width=None if sys.stdout.isatty() else 120)
-    grid = _build_grid(args)
-    cells = validate_cells(grid.cells())
-    out_dir = Path(grid.out)
+    kwargs = _grid_arguments(args)
+    plan = api.plan(args.grid, yes=args.yes, **kwargs)
+    requested = set(plan.requested)
+    n_refs = sum(1 for c in plan.cells if c.cell.algo not in requested)
+    grid = plan.grid
     console.print(
-        f"offbench: {len(cells)} cells ({len(grid.envs)} env(s) x {len(grid.algo_ids())} policies x "
-        f"{len(grid.seeds)} seed(s), plus references) -> {out_dir}"
+        f"offbench: {len(plan.cells)} cells ({len(grid.envs)} env(s) x {len(grid.algo_ids())} policies x "
+        f"{len(grid.seeds)} seed(s), plus {n_refs} reference cell(s)) -> {plan.out}"
     )
+    for line in env_registry.refused() + algo_registry.refused():
+        console.print(f"  note: {line}")
+    if "all" in grid.algos:
+        for name, reason in sorted(algo_registry.broken().items()):
+            console.print(f"  note: 'all' leaves out the broken algorithm {name!r}: {reason}")
     learners = [a for a in grid.algo_ids() if algo_registry.get(a).learns]
-    if learners and grid.train:
-        budget = ", ".join(f"{k}={v}" for k, v in sorted(grid.train.items()))
-        console.print(f"learning algorithms ({', '.join(learners)}) train with {budget}")
-        if not args.grid and args.frames is None and args.time_limit is None:
-            console.print(
-                "  (a quick budget; for the full one run: offbench run benchmarks/grids/full.toml)"
-            )
-    progress_bars = grid.workers == 1 and not args.quiet
+    if learners:
+        train = grid.train_options()
+        if grid.budget == "quick":
+            budget = f"the QUICK budget ({', '.join(f'{k}={v:,}' for k, v in sorted(train.items()))})"
+            hint = "; for each algorithm's full budget drop --quick (or run benchmarks/grids/full.toml)"
+        elif train:
+            budget = f"a custom budget ({', '.join(f'{k}={v:,}' for k, v in sorted(train.items()))}; the rest their defaults)"
+            hint = ""
+        else:
+            budget = "their full default budgets (algorithms/configs/<algo>.toml)"
+            hint = "; --quick trains 250,000 frames each"
+        console.print(f"learning algorithms ({', '.join(learners)}) train with {budget}{hint}")
+
+    progress_bars = plan.workers == 1 and not args.quiet
     started = time.perf_counter()
-    failures = []
     with Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
         console=console, transient=False, disable=args.quiet,
     ) as progress:
-        task = progress.add_task("cells", total=len(cells))
+        task = progress.add_task("cells", total=len(plan.cells))
 
         def on_done(outcome) -> None:
             progress.advance(task)
-            tag = {"ok": "done", "skipped": "skipped (finished before)", "failed": "FAILED"}[outcome.status]
-            if outcome.status == "failed":
-                failures.append(outcome)
+            if outcome.status == "skipped":
+                tag = "skipped (finished before)"
+            elif outcome.status == "ok":
+                tag = f"done in {outcome.seconds:.1f} s" + (f" (rerun: {outcome.note})" if outcome.note else "")
+            else:
+                where = " (see run.json)" if (outcome.run_dir / "run.json").exists() and not outcome.kept_previous else ""
+                tag = f"FAILED{where}: {outcome.error}" + (f"; {outcome.note}" if outcome.note else "")
             if not args.quiet or outcome.status == "failed":
-                progress.console.print(
-                    f"  {outcome.cell.run_id}: {tag}"
-                    + (f" in {outcome.seconds:.1f} s" if outcome.status == "ok" else "")
-                    + (f": {outcome.error}" if outcome.error else "")
-                )
+                progress.console.print(f"  {outcome.cell.run_id}: {tag}")
 
-        run_grid(
-            cells, out_dir, workers=grid.workers, resume=not args.no_resume, on_done=on_done,
-            progress=progress_bars,
-        )
-    console.print(f"finished in {time.perf_counter() - started:.1f} s; results in {out_dir}/")
-    try:
-        _print_summary(console, out_dir, set(grid.algo_ids()))
-    except ValueError as exc:
-        console.print(f"no summary: {exc}")
-    if failures:
-        console.print(f"{len(failures)} cell(s) failed; see run.json in their run directories")
+        result = api.execute(plan, resume=not args.no_resume, progress=progress_bars, on_done=on_done)
+    console.print(f"finished in {time.perf_counter() - started:.1f} s; results in {plan.out}/")
+    _print_summary(console, result, requested)
+    if result.failed:
+        console.print(f"{len(result.failed)} cell(s) failed; the others are kept (rerun to retry the failed ones)")
         return 1
     return 0
 
@@ -210,14 +277,22 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_list(args: argparse.Namespace) -> int:
     from .registry import algo_registry, env_registry
 
-    print("envs:")
-    for entry in env_registry.entries():
-        print(f"  {entry.id:<20} {entry.description}")
-    print("algorithms:")
-    for entry in algo_registry.entries():
-        tags = [t for t, on in (("learns", entry.learns), ("stochastic", entry.stochastic), ("privileged", entry.privileged)) if on]
-        suffix = f"  [{', '.join(tags)}]" if tags else ""
-        print(f"  {entry.id:<20} {entry.description}{suffix}")
+    for title, registry in (("envs", env_registry), ("algorithms", algo_registry)):
+        print(f"{title}:")
+        for entry in registry.entries():
+            tags = []
+            if title == "algorithms":
+                tags = [t for t, on in (("learns", entry.learns), ("stochastic", entry.stochastic),
+                                        ("privileged", entry.privileged)) if on]
+            source = registry.source(entry.id)
+            if not source.builtin:
+                tags.append(f"from {source}")
+            suffix = f"  [{', '.join(tags)}]" if tags else ""
+            print(f"  {entry.id:<20} {entry.description}{suffix}")
+        for name, reason in sorted(registry.broken().items()):
+            print(f"  {name:<20} BROKEN: {reason}")
+        for line in registry.refused():
+            print(f"  (refused) {line}")
     return 0
 
 
@@ -225,10 +300,15 @@ def _cmd_list(args: argparse.Namespace) -> int:
 def _cmd_traces_export(args: argparse.Namespace) -> int:
     from . import make_env
 
+    out = Path(args.out)
+    if not args.out.strip():
+        raise BadInput("--out is empty")
+    if out.is_dir():
+        raise BadInput(f"--out {out} is a directory; give a .parquet file name")
     options = _parse_options(args.env_opt, "--env-opt")
     env = make_env(args.env_id, num_envs=1, seed=0, split=args.split, **options)
     extra = {**env.describe(), "split": args.split, "env_options": options}
-    path = env.bank.to_parquet(args.out, extra_metadata=extra)
+    path = env.bank.to_parquet(out, extra_metadata=extra)
     print(f"wrote {env.bank.num_traces} traces x {env.bank.horizon} steps of {args.env_id} ({args.split}) to {path}")
     return 0
 
@@ -239,6 +319,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
     from .report import write_report
 
+    if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
+        raise BadInput(f"--out {args.out} exists and is not a directory")
     # The command as the user could retype it, for the report's provenance block.
     command = ["offbench", "report", args.results_dir]
     command += ["--out", args.out] if args.out else []
@@ -249,17 +331,25 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------- main
+class _Parser(argparse.ArgumentParser):
+    """argparse that exits 2 with one line (its default prints the whole usage first)."""
+
+    def error(self, message: str):  # noqa: D401 - argparse's hook
+        raise BadInput(message)
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="offbench", description="Benchmark robot offloading policies on TorchRL."
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="offbench", description="Benchmark robot offloading policies on TorchRL.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     run = sub.add_parser(
         "run",
         help="run a grid of env x policy x seed cells",
-        description="Run a grid from a TOML file and/or flags. With no arguments, runs the default "
-        "benchmark: every registered policy on Faces-v0 and Faces-Staged-v0, seeds 0,1,2, into ./results.",
+        description="Run a grid from a TOML file and/or flags. With no grid file and neither --env nor "
+        "--algo, runs the default benchmark: every registered policy on Faces-v0 and Faces-Staged-v0, "
+        "seeds 0,1,2, learners with the quick budget, into ./results. Otherwise learners train with "
+        "their full default budget unless --quick, --frames or --time-limit say otherwise.",
     )
     run.add_argument("grid", nargs="?", help="grid file (TOML); flags override its values")
     run.add_argument("--env", help="comma-separated env ids (default: Faces-v0,Faces-Staged-v0)")
@@ -270,11 +360,13 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--budget-fracs", help="evaluation budget fractions, each in (0, 1]")
     run.add_argument("--trials", type=int, help="trials per (trace, budget) (default: 4)")
     run.add_argument("--num-traces", type=int, help="test traces (default: 100)")
+    run.add_argument("--quick", action="store_true", help="train learners with the quick budget (250,000 frames)")
     run.add_argument("--frames", type=int, help="training frames of every learning algorithm")
-    run.add_argument("--time-limit", type=float, help="training seconds of every learning algorithm (at most)")
+    run.add_argument("--time-limit", type=float, help="training seconds of every learning algorithm (a cap)")
     run.add_argument("--env-opt", action="append", metavar="KEY=VALUE", help="env option, e.g. reward=paper-text")
     run.add_argument("--algo-opt", action="append", metavar="ALGO.KEY=VALUE", help="algorithm option, e.g. threshold.step=0.1")
     run.add_argument("--no-resume", action="store_true", help="rerun cells that already finished")
+    run.add_argument("--yes", action="store_true", help="confirm a grid of more than 1,000 cells or a sweep of more than 1,000 candidates")
     run.add_argument("--quiet", action="store_true", help="no progress bar or per-cell lines")
     run.set_defaults(func=_cmd_run)
 
@@ -287,11 +379,11 @@ def _parser() -> argparse.ArgumentParser:
     evaluate.add_argument("run_dir")
     evaluate.set_defaults(func=_cmd_evaluate)
 
-    lst = sub.add_parser("list", help="list registered envs and algorithms")
+    lst = sub.add_parser("list", help="list registered envs and algorithms (and broken plugins)")
     lst.set_defaults(func=_cmd_list)
 
     traces = sub.add_parser("traces", help="trace bank tools")
-    traces_sub = traces.add_subparsers(dest="traces_command", required=True)
+    traces_sub = traces.add_subparsers(dest="traces_command", required=True, parser_class=_Parser)
     export = traces_sub.add_parser("export", help="write the traces an env replays to a Parquet file")
     export.add_argument("env_id")
     export.add_argument("--split", choices=["train", "val", "test"], default="test")
@@ -303,7 +395,7 @@ def _parser() -> argparse.ArgumentParser:
         "report",
         help="write the leaderboard (Markdown, HTML) and figures of a results directory",
         description="Read every finished run under RESULTS_DIR and write leaderboard.md, index.html "
-        "(self-contained) and PNG figures. Failed runs are left out and listed.",
+        "(self-contained) and PNG figures. What is left out (failed runs, tables without run.json) is listed.",
     )
     report.add_argument("results_dir", metavar="RESULTS_DIR", help="a results directory (offbench run --out)")
     report.add_argument("--out", help="report directory (default: RESULTS_DIR/report)")
@@ -312,21 +404,45 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _user_error_types() -> tuple[type[BaseException], ...]:
+    from .registry import BrokenEntryError, UnknownIdError
+
+    return (BadInput, ValueError, LookupError, UnknownIdError, BrokenEntryError, OSError)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    if isinstance(exc, OSError) and exc.strerror:
+        where = f": {exc.filename}" if exc.filename else ""
+        text = f"{exc.strerror}{where}"
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``offbench`` console script."""
-    args = _parser().parse_args(argv)
-    from .envs.traces import TraceFileError
-    from .registry import UnknownIdError
-
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
     try:
+        args = _parser().parse_args(argv)
         return int(args.func(args))
-    except (_BadInput, UnknownIdError, TraceFileError, ValueError, FileNotFoundError) as exc:
-        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"offbench: error: {message}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("offbench: interrupted; finished cells are kept, rerun to resume", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader went away (``offbench list | head``): stop quietly.
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except OSError:
+            pass
+        return 0
+    except Exception as exc:
+        if debug:
+            raise
+        user = isinstance(exc, _user_error_types())
+        hint = "" if user else " (an internal error: rerun with --debug for the traceback)"
+        print(f"offbench: error: {_one_line(exc)}{hint}", file=sys.stderr)
+        return 2 if user else 1
 
 
 if __name__ == "__main__":

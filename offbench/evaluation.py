@@ -10,17 +10,27 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import pandas as pd
 import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType
 
 from .envs.offload import DEFAULT_BUDGET_FRACS, budget_from_fraction
 
-__all__ = ["EvalProtocol", "evaluate_policy", "play_schedule", "derive_seed", "EPISODE_COLUMNS"]
+__all__ = [
+    "EvalProtocol",
+    "evaluate_policy",
+    "play_schedule",
+    "derive_seed",
+    "EPISODE_COLUMNS",
+    "ActionCheck",
+    "InvalidActionError",
+]
 
 #: Columns of the per-episode table :func:`evaluate_policy` returns (the pipeline adds run_id,
 #: env_id, env_config, algo and seed in front).
@@ -40,6 +50,7 @@ EPISODE_COLUMNS = (
     "accuracy",
     "decisions",
     "bytes_sent",
+    "masked_actions",
 )
 
 
@@ -64,16 +75,28 @@ class EvalProtocol:
     trials: int = 4
 
     def __post_init__(self) -> None:
-        if self.num_traces < 1:
-            raise ValueError(f"num_traces must be >= 1, got {self.num_traces}")
-        if self.trials < 1:
-            raise ValueError(f"trials must be >= 1, got {self.trials}")
-        if not self.budget_fracs:
-            raise ValueError("budget_fracs must not be empty")
+        for name in ("num_traces", "trials"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                if isinstance(value, float) and value.is_integer():
+                    value = int(value)
+                    object.__setattr__(self, name, value)
+                else:
+                    raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+            if value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+        if isinstance(self.budget_fracs, (str, bytes)) or not self.budget_fracs:
+            raise ValueError("budget_fracs must be a non-empty list of fractions in (0, 1]")
+        fracs = []
         for frac in self.budget_fracs:
-            if not 0.0 < float(frac) <= 1.0:
+            if isinstance(frac, bool) or not isinstance(frac, (int, float)):
+                raise ValueError(f"budget fraction {frac!r} is not a number")
+            if not 0.0 < float(frac) <= 1.0:  # NaN fails this too
                 raise ValueError(f"budget fraction {frac} is outside (0, 1]")
-        object.__setattr__(self, "budget_fracs", tuple(float(f) for f in self.budget_fracs))
+            if float(frac) in fracs:
+                raise ValueError(f"budget fraction {frac} is listed twice")
+            fracs.append(float(frac))
+        object.__setattr__(self, "budget_fracs", tuple(fracs))
 
     @classmethod
     def from_config(cls, config: dict[str, Any] | None = None, **overrides: Any) -> EvalProtocol:
@@ -84,6 +107,17 @@ class EvalProtocol:
         if "budget_fracs" in values:
             values["budget_fracs"] = tuple(values["budget_fracs"])
         return cls(**values)
+
+    @property
+    def num_episodes(self) -> int:
+        """Episodes the protocol plays in all: traces x budget fractions x trials."""
+        return self.episodes_per_trial * self.trials
+
+    @property
+    def label(self) -> str:
+        """A short canonical name, e.g. ``100x[0.1,0.2,0.5,0.7,1]x4`` (the episodes' ``protocol``)."""
+        fracs = ",".join(f"{f:g}" for f in self.budget_fracs)
+        return f"{self.num_traces}x[{fracs}]x{self.trials}"
 
     @property
     def episodes_per_trial(self) -> int:
@@ -100,6 +134,57 @@ class EvalProtocol:
         fracs = torch.tensor(self.budget_fracs, dtype=torch.float64).repeat(self.num_traces)
         budgets = budget_from_fraction(fracs, horizon)
         return rows, fracs, budgets
+
+
+class InvalidActionError(RuntimeError):
+    """A policy wrote something that is not a valid action tensor (the message says what)."""
+
+
+class ActionCheck(TensorDictModuleBase):
+    """Runs a policy and checks what it wrote before the env sees it.
+
+    A valid output is an integer tensor of shape ``[num_envs]`` with values 0..3. Anything else
+    (action 7, a one-hot ``[N, 4]`` tensor, floats, ``[N, 1]``) stops the evaluation with an
+    :class:`InvalidActionError` that names the policy and what it returned. Masked actions are
+    valid tensors: they are executed as docs/dynamics.md says and counted per episode
+    (``masked_actions``), so the summary can flag the policy.
+
+    Args:
+        policy: the policy module.
+        name: the policy's id, for the message.
+        batch_shape: the env's batch shape.
+    """
+
+    def __init__(self, policy: Any, name: str, batch_shape: torch.Size) -> None:
+        super().__init__()
+        self.policy = policy
+        self.name = name
+        self.batch_shape = torch.Size(batch_shape)
+        self.in_keys = list(getattr(policy, "in_keys", ["observation", "action_mask"]))
+        self.out_keys = list(getattr(policy, "out_keys", ["action"]))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = self.policy(tensordict)
+        if out is None:
+            out = tensordict
+        action = out.get("action", None)
+        if not isinstance(action, torch.Tensor):
+            raise InvalidActionError(f"policy {self.name!r} did not write an 'action' tensor (got {type(action).__name__})")
+        if action.dtype.is_floating_point or action.dtype.is_complex or action.dtype == torch.bool:
+            raise InvalidActionError(
+                f"policy {self.name!r} returned actions of dtype {action.dtype}; expected an integer "
+                f"tensor of shape {list(self.batch_shape)} with values 0..3"
+            )
+        if action.shape != self.batch_shape:
+            raise InvalidActionError(
+                f"policy {self.name!r} returned actions of shape {list(action.shape)}; expected "
+                f"{list(self.batch_shape)} (one action index 0..3 per env, not one-hot)"
+            )
+        bad = (action < 0) | (action > 3)
+        if bool(bad.any()):
+            values = sorted({int(v) for v in action[bad].reshape(-1)[:20]})
+            raise InvalidActionError(f"policy {self.name!r} returned action value(s) {values}; valid actions are 0..3")
+        return out
 
 
 def play_schedule(env: Any, policy: Any, rows: torch.Tensor, budgets: torch.Tensor) -> pd.DataFrame:
@@ -166,7 +251,7 @@ def play_schedule(env: Any, policy: Any, rows: torch.Tensor, budgets: torch.Tens
     )
 
 
-_COUNTS = ("n_reuse_robot", "n_reuse_cloud", "robot_queries", "cloud_queries", "decisions")
+_COUNTS = ("n_reuse_robot", "n_reuse_cloud", "robot_queries", "cloud_queries", "decisions", "masked_actions")
 
 
 def _episode_sums(batch: Any, num_episodes: int) -> dict[str, torch.Tensor]:
@@ -183,6 +268,9 @@ def _episode_sums(batch: Any, num_episodes: int) -> dict[str, torch.Tensor]:
 
     action = info.get("action")
     scored = info.get("scored")
+    # The action the policy chose (before conversion rules) against the mask it was given.
+    chosen = batch.get("action").reshape(action.shape)
+    masked = ~batch.get("action_mask").gather(-1, chosen.unsqueeze(-1)).squeeze(-1)
     return {
         "done": total(nxt.get("done")),
         "reward": total(nxt.get("reward")),
@@ -196,19 +284,29 @@ def _episode_sums(batch: Any, num_episodes: int) -> dict[str, torch.Tensor]:
         "correct": total(info.get("correct")),
         "scored": total(scored),
         "bytes_sent": total(info.get("bytes_sent")),
+        "masked_actions": total(masked),
     }
 
 
-def evaluate_policy(env: Any, policy: Any, protocol: EvalProtocol, *, seed: int = 0) -> pd.DataFrame:
+def evaluate_policy(
+    env: Any,
+    policy: Any,
+    protocol: EvalProtocol,
+    *,
+    seed: int = 0,
+    reseed: Callable[[Any, int], None] | None = None,
+) -> pd.DataFrame:
     """Play the protocol's episodes with a policy and return one row per episode.
 
     Args:
         env: an offloading env on the split to evaluate (its first ``num_traces`` traces are used);
             ``num_envs = protocol.episodes_per_trial`` plays a trial in one batched pass.
-        policy: a tensordict module writing ``"action"``. If it has ``reseed(seed)``, it is
-            reseeded per trial with a seed derived from ``(seed, trial)``.
+        policy: a tensordict module writing ``"action"``.
         protocol: the episodes to play.
         seed: the cell's seed.
+        reseed: ``reseed(policy, seed)`` for a stochastic policy: called before every trial with
+            a seed derived from ``(seed, trial)``. torch's global generator is seeded the same
+            way, so even a policy that draws from it is reproducible.
 
     Returns:
         A frame with :data:`EPISODE_COLUMNS`, one row per (trial, trace, budget fraction).
@@ -226,8 +324,10 @@ def evaluate_policy(env: Any, policy: Any, protocol: EvalProtocol, *, seed: int 
     per_trial = protocol.episodes_per_trial
     parts = []
     for trial in range(protocol.trials):
-        if hasattr(policy, "reseed"):
-            policy.reseed(derive_seed(seed, "trial", trial))
+        trial_seed = derive_seed(seed, "trial", trial)
+        torch.manual_seed(trial_seed)
+        if reseed is not None:
+            reseed(policy, trial_seed)
         part = play_schedule(env, policy, rows, budgets)
         part["trial"] = trial
         parts.append(part)
@@ -237,4 +337,6 @@ def evaluate_policy(env: Any, policy: Any, protocol: EvalProtocol, *, seed: int 
     table["budget_frac"] = fracs.numpy()[index]
     table["budget"] = budgets.numpy()[index]
     table["episode"] = table["trial"] * per_trial + table["episode"]
-    return table[list(EPISODE_COLUMNS)]
+    table = table[list(EPISODE_COLUMNS)]
+    table.insert(0, "protocol", protocol.label)
+    return table

@@ -2,9 +2,9 @@
 
 A grid file looks like ``benchmarks/grids/default.toml``::
 
-    envs = ["Faces-v0", "Faces-Staged-v0"]
-    algos = "all"                 # or a list of ids
-    seeds = [0, 1, 2]
+    envs = ["Faces-v0", "Faces-Staged-v0"]     # required
+    algos = "all"                 # required: a list of ids, or "all"
+    seeds = [0, 1, 2]             # optional (default [0])
     out = "results"               # optional
     workers = 1                   # optional
 
@@ -20,8 +20,13 @@ A grid file looks like ``benchmarks/grids/default.toml``::
     step = 0.05
 
     [train]                       # optional; training budget of every learning algorithm
-    frames = 250_000              # (per-algorithm algo_options override it)
-    time_limit = 600              # seconds, at most
+    budget = "quick"              # "default" (each algorithm's own, the default) or "quick"
+    frames = 250_000              # overrides the budget's frames
+    time_limit = 600              # seconds at most (a safety cap)
+
+Every value is checked for its type and range when the file is read (``true`` is not a number,
+``10.7`` is not an integer, lists must not be empty or hold duplicates); per-algorithm and
+per-env options are checked against their declarations before any work starts.
 """
 
 from __future__ import annotations
@@ -32,19 +37,28 @@ from pathlib import Path
 from typing import Any
 
 from .evaluation import EvalProtocol
+from .options import Option, OptionError
 from .pipeline import Cell
-from .registry import algo_registry, env_registry
-from .scores import REFERENCE_ALGOS
+from .registry import REFERENCE_IDS, algo_registry, env_registry
 
-__all__ = ["Grid", "load_grid", "DEFAULT_ENVS", "GridError", "QUICK_TRAIN"]
+__all__ = ["Grid", "load_grid", "DEFAULT_ENVS", "GridError", "QUICK_TRAIN", "TRAIN_BUDGETS"]
 
 #: The default benchmark's scenarios.
 DEFAULT_ENVS = ("Faces-v0", "Faces-Staged-v0")
 _KEYS = {"envs", "algos", "seeds", "out", "workers", "protocol", "env_options", "algo_options", "train"}
-_TRAIN_KEYS = {"frames", "time_limit"}
-#: The quick training budget of the no-argument default benchmark (about 15 minutes in all). A
-#: frame budget, not a time limit, so the results do not depend on how busy the machine is.
+#: The quick training budget of the default benchmark (``--quick``). A frame budget, not a time
+#: limit, so that the results do not depend on how busy the machine is.
 QUICK_TRAIN = {"frames": 250_000}
+#: Named training budgets: each algorithm's own default, or the quick one.
+TRAIN_BUDGETS = ("default", "quick")
+
+_ID_LIST = Option("list[str]", unique=True)
+_SEEDS = Option("list[int]", low=0, unique=True)
+_TRAIN = {
+    "budget": Option("str", choices=TRAIN_BUDGETS, doc="named training budget"),
+    "frames": Option("int", low=1, doc="training frames of every learner"),
+    "time_limit": Option("float", low=0.0, low_open=True, doc="training seconds at most"),
+}
 
 
 class GridError(ValueError):
@@ -57,12 +71,13 @@ class Grid:
 
     Attributes:
         envs: env ids.
-        algos: algorithm ids (``["all"]`` expands to every registered one).
+        algos: algorithm ids (``["all"]`` expands to every registered, working one).
         seeds: seeds.
         protocol: the evaluation protocol.
-        env_options: scenario overrides for every env.
+        env_options: scenario options for every env.
         algo_options: per-algorithm config overrides.
-        train: training budget (``frames``, ``time_limit``) for every learning algorithm.
+        train: training budget overrides (``frames``, ``time_limit``) for every learner.
+        budget: ``"default"`` (each learner's own) or ``"quick"`` (:data:`QUICK_TRAIN`).
         out: results directory.
         workers: local worker processes.
     """
@@ -74,6 +89,7 @@ class Grid:
     env_options: dict[str, Any] = field(default_factory=dict)
     algo_options: dict[str, dict[str, Any]] = field(default_factory=dict)
     train: dict[str, Any] = field(default_factory=dict)
+    budget: str = "default"
     out: str = "results"
     workers: int = 1
 
@@ -86,19 +102,28 @@ class Grid:
                     ids.append(item)
         return ids
 
+    def train_options(self) -> dict[str, Any]:
+        """The training-budget options every learner of the grid gets."""
+        base = dict(QUICK_TRAIN) if self.budget == "quick" else {}
+        return {**base, **self.train}
+
     def cells(self, *, with_references: bool = True) -> list[Cell]:
         """Every cell of the grid.
 
         With ``with_references``, all-robot and the oracle are added for every env (once, at the
-        first seed: both are deterministic) when the grid does not ask for them, so the normalised
-        score can always be computed.
+        first seed: both are deterministic) when the grid does not ask for them, so that the
+        normalised score can always be computed.
 
         Raises:
-            UnknownIdError: for unknown env or algorithm ids.
-            GridError: for an empty grid or options given for an algorithm not in it.
+            UnknownIdError, BrokenEntryError: for unknown or broken env or algorithm ids.
+            GridError: for an empty grid, duplicates, or options given for an algorithm not in it.
         """
-        if not self.envs or not self.algos or not self.seeds:
-            raise GridError("a grid needs at least one env, one algorithm and one seed")
+        for name, values in (("envs", self.envs), ("algos", self.algos), ("seeds", self.seeds)):
+            if not values:
+                raise GridError(f"the grid has no {name}")
+            duplicates = sorted({str(v) for v in values if list(values).count(v) > 1})
+            if duplicates:
+                raise GridError(f"{name} lists {', '.join(duplicates)} more than once")
         for env_id in self.envs:
             env_registry.get(env_id)
         algos = self.algo_ids()
@@ -113,7 +138,7 @@ class Grid:
                 for seed in self.seeds:
                     cells.append(self._cell(env_id, algo, seed))
             if with_references:
-                for ref in REFERENCE_ALGOS:
+                for ref in REFERENCE_IDS:
                     if ref not in algos:
                         cells.append(self._cell(env_id, ref, self.seeds[0]))
         return cells
@@ -121,7 +146,7 @@ class Grid:
     def _cell(self, env_id: str, algo: str, seed: int) -> Cell:
         options = dict(self.algo_options.get(algo, {}))
         if algo_registry.get(algo).learns:
-            options = {**self.train, **options}
+            options = {**self.train_options(), **options}
         return Cell(
             env_id=env_id,
             algo=algo,
@@ -132,17 +157,27 @@ class Grid:
         )
 
 
+def _check(path: Path, where: str, option: Option, value: Any) -> Any:
+    try:
+        return option.check(where, value)
+    except OptionError as exc:
+        raise GridError(f"{path}: {str(exc).replace('option ', 'key ', 1)}") from None
+
+
 def load_grid(path: str | Path) -> Grid:
     """Read a grid file.
 
     Raises:
-        GridError: if the file is missing, is not valid TOML, or has unknown or mistyped keys.
+        GridError: if the file is missing, is not valid TOML, or has unknown, missing or mistyped
+            keys.
     """
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise GridError(f"grid file not found: {path}") from None
+    except IsADirectoryError:
+        raise GridError(f"{path} is a directory, not a grid file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise GridError(f"cannot read grid file {path}: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
@@ -150,42 +185,52 @@ def load_grid(path: str | Path) -> Grid:
     unknown = sorted(set(data) - _KEYS)
     if unknown:
         raise GridError(f"{path}: unknown key(s) {', '.join(unknown)} (known: {', '.join(sorted(_KEYS))})")
+    missing = [k for k in ("envs", "algos") if k not in data]
+    if missing:
+        raise GridError(f"{path}: missing key(s) {', '.join(missing)}: a grid file says which envs and algos it runs")
     grid = Grid()
 
-    def as_list(key: str, kind: type) -> list:
+    def id_list(key: str) -> list[str]:
         value = data[key]
-        value = [value] if isinstance(value, (str, int)) and not isinstance(value, bool) else value
-        if not isinstance(value, list) or not all(isinstance(v, kind) and not isinstance(v, bool) for v in value):
-            raise GridError(f"{path}: {key} must be a list of {kind.__name__}s")
-        return value
+        return list(_check(path, key, _ID_LIST, [value] if isinstance(value, str) else value))
 
-    if "envs" in data:
-        grid.envs = as_list("envs", str)
-    if "algos" in data:
-        grid.algos = as_list("algos", str)
+    grid.envs = id_list("envs")
+    grid.algos = id_list("algos")
     if "seeds" in data:
-        grid.seeds = as_list("seeds", int)
+        value = data["seeds"]
+        grid.seeds = list(_check(path, "seeds", _SEEDS, [value] if isinstance(value, int) and not isinstance(value, bool) else value))
     if "out" in data:
-        grid.out = str(data["out"])
+        grid.out = _check(path, "out", Option("path"), data["out"])
     if "workers" in data:
-        if not isinstance(data["workers"], int) or data["workers"] < 1:
-            raise GridError(f"{path}: workers must be a positive integer")
-        grid.workers = data["workers"]
+        grid.workers = _check(path, "workers", Option("int", low=1), data["workers"])
     for key in ("protocol", "env_options", "algo_options", "train"):
         if key in data and not isinstance(data[key], dict):
             raise GridError(f"{path}: [{key}] must be a table")
     if "protocol" in data:
-        try:
-            grid.protocol = EvalProtocol.from_config(data["protocol"])
-        except (TypeError, ValueError) as exc:
-            raise GridError(f"{path}: [protocol]: {exc}") from None
-        stray = sorted(set(data["protocol"]) - {"num_traces", "budget_fracs", "trials"})
+        table = data["protocol"]
+        stray = sorted(set(table) - {"num_traces", "budget_fracs", "trials"})
         if stray:
             raise GridError(f"{path}: [protocol] has unknown key(s) {', '.join(stray)}")
-    stray = sorted(set(data.get("train", {})) - _TRAIN_KEYS)
+        values: dict[str, Any] = {}
+        if "num_traces" in table:
+            values["num_traces"] = _check(path, "protocol.num_traces", Option("int", low=1), table["num_traces"])
+        if "trials" in table:
+            values["trials"] = _check(path, "protocol.trials", Option("int", low=1), table["trials"])
+        if "budget_fracs" in table:
+            values["budget_fracs"] = _check(
+                path, "protocol.budget_fracs",
+                Option("list[float]", low=0.0, low_open=True, high=1.0, unique=True), table["budget_fracs"],
+            )
+        grid.protocol = EvalProtocol(**values)
+    train = dict(data.get("train", {}))
+    stray = sorted(set(train) - set(_TRAIN))
     if stray:
-        raise GridError(f"{path}: [train] has unknown key(s) {', '.join(stray)} (known: frames, time_limit)")
-    grid.train = dict(data.get("train", {}))
+        raise GridError(f"{path}: [train] has unknown key(s) {', '.join(stray)} (known: {', '.join(_TRAIN)})")
+    for key, option in _TRAIN.items():
+        if key in train:
+            train[key] = _check(path, f"train.{key}", option, train[key])
+    grid.budget = train.pop("budget", "default")
+    grid.train = train
     grid.env_options = dict(data.get("env_options", {}))
     algo_options = data.get("algo_options", {})
     for algo, options in algo_options.items():

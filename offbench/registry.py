@@ -22,6 +22,7 @@ from __future__ import annotations
 import difflib
 import hashlib
 import importlib.util
+import inspect
 import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -43,6 +44,8 @@ __all__ = [
     "register_env",
     "register_algorithm",
     "REFERENCE_IDS",
+    "SPLITS",
+    "RESERVED_ENV_OPTIONS",
 ]
 
 ENV_GROUP = "offbench.envs"
@@ -53,8 +56,17 @@ BUILTIN_DISTRIBUTION = "offbench"
 REFERENCE_IDS = ("all-robot", "oracle")
 _ENV_ID = re.compile(r"^[A-Za-z][A-Za-z0-9_.-]*-v\d+$")
 _ALGO_ID = re.compile(r"^[a-z][a-z0-9_.-]*$")
-#: Splits a scenario can have.
-SPLIT_NAMES = ("train", "val", "test")
+#: The splits every scenario has: training traces, validation traces (for tuning) and test
+#: traces (the evaluation protocol), from disjoint data.
+SPLITS = ("train", "val", "test")
+
+#: Arguments of ``EnvEntry.make`` that offbench sets itself, with the reason (never options).
+RESERVED_ENV_OPTIONS = {
+    "num_envs": "offbench sets the batch size (the protocol decides it)",
+    "seed": "the cell's seed sets it (--seeds)",
+    "split": "offbench picks the split (test for evaluation, val for tuning, train for training)",
+    "privileged": "only the oracle's env has the privileged key, and offbench decides that",
+}
 
 
 def _one_line(exc: BaseException) -> str:
@@ -141,6 +153,27 @@ class EnvEntry:
     description: str
     make: Callable[..., Any]
     options: Mapping[str, Option] | None = None
+
+    def option_schema(self) -> dict[str, Option] | None:
+        """The declared options, else those read off ``make``'s signature; None when ``make``
+        takes ``**options`` without a declaration (then only building the env can check them)."""
+        if self.options is not None:
+            return dict(self.options)
+        params = inspect.signature(self.make).parameters
+        if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+            return None
+        schema: dict[str, Option] = {}
+        for name, param in params.items():
+            if name in RESERVED_ENV_OPTIONS or param.kind not in (
+                inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD
+            ):
+                continue
+            default = None if param.default is inspect.Parameter.empty else param.default
+            option = infer_options({name: default})[name]
+            # A signature says the kind, not the range: keep the kind only.
+            schema[name] = Option(option.kind, default=default, nullable=default is None,
+                                  min_length=0 if option.element_kind else 1)
+        return schema
 
     def __post_init__(self) -> None:
         if not isinstance(self.id, str) or not _ENV_ID.match(self.id):
@@ -367,6 +400,9 @@ class Registry(Generic[E]):
             if obj.id != name:
                 broken[name] = f"entry point {name!r} ({ep.value}, {source}) holds an entry with id {obj.id!r}"
                 continue
+            if getattr(obj, "privileged", False) and not source.builtin:
+                broken[name] = f"{ep.value} ({source}) asks for privileged=True: only offbench's own oracle may read the privileged key"
+                continue
             entries[name] = obj
             sources[name] = source
         self._entries, self._sources, self._broken, self._refused = entries, sources, broken, refused
@@ -389,6 +425,10 @@ class Registry(Generic[E]):
             owner = self.source(entry.id) if entry.id in entries else "a broken entry point"
             raise RegistrationError(
                 f"{self.kind} id {entry.id!r} from this process clashes with {owner}: it is already registered"
+            )
+        if getattr(entry, "privileged", False):
+            raise RegistrationError(
+                f"{self.kind} {entry.id!r} asks for privileged=True: only offbench's own oracle may read the privileged key"
             )
         module = getattr(entry.build if isinstance(entry, AlgoEntry) else entry.make, "__module__", "") or ""
         self._local[entry.id] = entry

@@ -8,6 +8,7 @@ the cell in progress and a rerun can tell finished cells from the rest.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import platform
 import subprocess
@@ -22,6 +23,8 @@ __all__ = [
     "atomic_write_text",
     "atomic_write_json",
     "atomic_write_parquet",
+    "file_sha256",
+    "run_files",
     "read_run",
     "load_episodes",
     "ResultsError",
@@ -42,13 +45,32 @@ def atomic_write_parquet(path: str | Path, frame: pd.DataFrame) -> Path:
     return atomic_write(path, lambda tmp: frame.to_parquet(tmp, index=False))
 
 
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def run_files(results_dir: str | Path) -> list[Path]:
+    """Every run.json under a results directory, skipping hidden directories (staging areas)."""
+    root = Path(results_dir)
+    return sorted(
+        p for p in root.rglob(RUN_FILE)
+        if not any(part.startswith(".") for part in p.relative_to(root).parts[:-1])
+    )
+
+
 def read_run(run_dir: str | Path) -> dict[str, Any] | None:
     """The run.json of a run directory, or None if there is none (or it is unreadable)."""
     path = Path(run_dir) / RUN_FILE
     try:
-        return json.loads(path.read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
+        run = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return None
+    return run if isinstance(run, dict) else None
 
 
 def load_episodes(results_dir: str | Path) -> tuple[pd.DataFrame, list[dict[str, Any]]]:
@@ -65,7 +87,7 @@ def load_episodes(results_dir: str | Path) -> tuple[pd.DataFrame, list[dict[str,
     if not root.is_dir():
         raise ResultsError(f"results directory not found: {root}")
     frames, failed = [], []
-    for run_file in sorted(root.rglob(RUN_FILE)):
+    for run_file in run_files(root):
         run = read_run(run_file.parent)
         if run is None:
             raise ResultsError(f"{run_file} is not valid JSON")

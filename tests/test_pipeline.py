@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 
 from offbench.evaluation import EPISODE_COLUMNS, EvalProtocol
-from offbench.pipeline import Cell, run_cell, run_grid, validate_cells
+from offbench.pipeline import Cell, check_cells, run_cell, run_grid, validate_cells
 from offbench.registry import AlgoEntry, algo_registry
 from offbench.results import load_episodes
 from offbench.scores import add_normalized_score, summary_table
@@ -142,7 +142,7 @@ def test_validate_cells_rejects_bad_input_before_work():
         validate_cells([_cell("all-robots")])
     with pytest.raises(ValueError, match="has no option"):
         validate_cells([_cell("threshold", algo_options={"treshold": 0.5})])
-    with pytest.raises(ValueError, match="does not take the option"):
+    with pytest.raises(ValueError, match="has no option .rewrd.; did you mean reward"):
         validate_cells([_cell("all-robot", env_options={"rewrd": "paper-text"})])
     with pytest.raises(ValueError, match="outside"):
         EvalProtocol(budget_fracs=(0.0, 0.5))
@@ -153,6 +153,8 @@ def test_validate_cells_rejects_bad_input_before_work():
 def test_tuning_uses_validation_traces_never_test(tmp_path, monkeypatch):
     import offbench.pipeline as pipeline
 
+    cell = _cell("threshold", algo_options={"step": 0.25})
+    fingerprint = check_cells([cell])[0].fingerprint
     splits = []
     real = pipeline.make_env
 
@@ -161,9 +163,34 @@ def test_tuning_uses_validation_traces_never_test(tmp_path, monkeypatch):
         return real(env_id, **kwargs)
 
     monkeypatch.setattr(pipeline, "make_env", spy)
-    outcome = run_cell(_cell("threshold", algo_options={"step": 0.25}), tmp_path)
+    outcome = run_cell(cell, tmp_path, fingerprint=fingerprint)
     assert outcome.status == "ok", outcome.error
     assert splits[0] == "test" and set(splits[1:]) == {"val"}
     run = json.loads((outcome.run_dir / "run.json").read_text())
     tuning = run["policy"]["tuning"]
     assert tuning["parameter"] == "threshold" and set(map(float, tuning["validation_returns"])) == {0.0, 0.25, 0.5, 0.75, 1.0}
+
+
+def test_build_context_gives_only_the_declared_splits_and_never_test(tmp_path):
+    seen = {}
+
+    def build(ctx):
+        for split in ("test", "train", "val"):
+            try:
+                ctx.make_env(split=split)
+                seen[split] = "ok"
+            except ValueError as exc:
+                seen[split] = str(exc)
+        from offbench.baselines.heuristics import AllRobotPolicy
+
+        return AllRobotPolicy(ctx.env)
+
+    algo_registry.register(AlgoEntry(id="split-probe", description="probe", build=build, splits=("val",)))
+    try:
+        outcome = run_cell(_cell("split-probe"), tmp_path)
+    finally:
+        algo_registry.unregister("split-probe")
+    assert outcome.status == "ok", outcome.error
+    assert seen["val"] == "ok"
+    assert "asked for the test split" in seen["test"]
+    assert "declares splits=val" in seen["train"]

@@ -28,7 +28,7 @@ def test_unknown_ids_suggest_close_matches():
 
 
 def test_make_env_rejects_unknown_options_and_splits():
-    with pytest.raises(ValueError, match="does not take the option"):
+    with pytest.raises(ValueError, match="has no option"):
         offbench.make_env("Faces-v0", rewards="paper-code")
     with pytest.raises(ValueError, match="unknown split"):
         offbench.make_env("Faces-v0", split="dev")

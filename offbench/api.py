@@ -1,0 +1,285 @@
+"""The Python API: run a grid exactly as ``offbench run`` does, and read its results.
+
+::
+
+    import offbench
+    result = offbench.run(envs=["Faces-v0"], algos=["all-cloud", "threshold"], seeds=[0, 1],
+                          out="runs/demo", num_traces=10, trials=1)
+    print(offbench.summary(result.episodes))
+
+:func:`run` takes a grid file, a :class:`~offbench.grid.Grid`, a list of
+:class:`~offbench.pipeline.Cell` or keyword arguments like the CLI's flags; it adds the reference
+policies (all-robot and the oracle) exactly as the CLI does, checks everything before any work
+starts and returns the episodes table of the grid's cells with every cell's outcome.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from .evaluation import EvalProtocol
+from .grid import Grid, GridError, load_grid
+from .pipeline import Cell, CellOutcome, CheckedCell, check_cells, run_grid
+from .registry import REFERENCE_IDS
+from .results import EPISODES_FILE, ResultsError
+
+__all__ = ["run", "plan", "Plan", "RunResult"]
+
+
+@dataclass
+class Plan:
+    """A checked grid, ready to run (:func:`plan`).
+
+    Attributes:
+        cells: the cells with their resume fingerprints, references included.
+        out: the results directory.
+        workers: local worker processes.
+        grid: the grid the cells came from (None when cells were given directly).
+        requested: the algorithm ids the user asked for (the rest are references).
+    """
+
+    cells: list[CheckedCell]
+    out: Path
+    workers: int = 1
+    grid: Grid | None = None
+    requested: list[str] = field(default_factory=list)
+
+
+@dataclass
+class RunResult:
+    """What :func:`run` returns.
+
+    Attributes:
+        episodes: the episodes rows of every finished cell of the grid (this run's and the ones
+            resumed), references included.
+        outcomes: every cell's outcome, in the grid's order.
+        out: the results directory.
+    """
+
+    episodes: pd.DataFrame
+    outcomes: list[CellOutcome]
+    out: Path
+
+    @property
+    def failed(self) -> list[CellOutcome]:
+        """The cells that failed."""
+        return [o for o in self.outcomes if o.status == "failed"]
+
+    @property
+    def ok(self) -> bool:
+        """Whether every cell finished."""
+        return not self.failed
+
+
+def _finite_positive(name: str, value: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise GridError(f"{name} must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
+def _positive_int(name: str, value: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise GridError(f"{name} must be an integer >= 1, got {value!r}")
+    return value
+
+
+def make_grid(
+    grid: str | Path | Grid | None = None,
+    *,
+    envs: Sequence[str] | None = None,
+    algos: Sequence[str] | None = None,
+    seeds: Sequence[int] | None = None,
+    out: str | Path | None = None,
+    workers: int | None = None,
+    num_traces: int | None = None,
+    budget_fracs: Sequence[float] | None = None,
+    trials: int | None = None,
+    frames: int | None = None,
+    time_limit: float | None = None,
+    quick: bool | None = None,
+    env_options: Mapping[str, Any] | None = None,
+    algo_options: Mapping[str, Mapping[str, Any]] | None = None,
+) -> Grid:
+    """The grid a run means: a file or :class:`Grid`, then each given argument overrides its value.
+
+    With no grid and neither ``envs`` nor ``algos``, it is the default benchmark: every policy on
+    both Faces envs, seeds 0, 1, 2, with the quick training budget (unless ``quick=False``).
+
+    Raises:
+        GridError: for a bad value (one line).
+    """
+    if isinstance(grid, Grid):
+        base = grid
+    elif grid is not None:
+        base = load_grid(grid)
+    else:
+        default = envs is None and algos is None
+        base = Grid(seeds=[0, 1, 2], budget="quick" if default else "default")
+    if envs is not None:
+        base.envs = list(envs)
+    if algos is not None:
+        base.algos = list(algos)
+    if seeds is not None:
+        base.seeds = [int(s) if not isinstance(s, bool) else s for s in seeds]
+        bad = [s for s in base.seeds if isinstance(s, bool) or not isinstance(s, int) or s < 0]
+        if bad:
+            raise GridError(f"seeds must be non-negative integers, got {bad[0]!r}")
+    if out is not None:
+        if not str(out).strip():
+            raise GridError("the results directory (--out) is empty")
+        base.out = str(out)
+    if workers is not None:
+        base.workers = _positive_int("workers", workers)
+    protocol = {}
+    if num_traces is not None:
+        protocol["num_traces"] = _positive_int("num_traces", num_traces)
+    if trials is not None:
+        protocol["trials"] = _positive_int("trials", trials)
+    if budget_fracs is not None:
+        protocol["budget_fracs"] = tuple(budget_fracs)
+    if protocol:
+        try:
+            base.protocol = EvalProtocol.from_config(base.protocol.to_dict(), **protocol)
+        except (TypeError, ValueError) as exc:
+            raise GridError(str(exc)) from None
+    if quick is not None:
+        base.budget = "quick" if quick else "default"
+    if frames is not None:
+        base.train["frames"] = _positive_int("frames", frames)
+    if time_limit is not None:
+        base.train["time_limit"] = _finite_positive("time_limit", time_limit)
+    if env_options:
+        base.env_options.update(env_options)
+    for algo, options in (algo_options or {}).items():
+        base.algo_options.setdefault(algo, {}).update(options)
+    return base
+
+
+def plan(
+    grid: str | Path | Grid | Iterable[Cell] | None = None,
+    *,
+    yes: bool = False,
+    references: bool = True,
+    **overrides: Any,
+) -> Plan:
+    """Check a grid before running it (see :func:`run` for the arguments).
+
+    Raises:
+        GridError, OptionError, UnknownIdError, BrokenEntryError, GridTooLargeError, ValueError:
+            for bad input, before any work starts (one line each).
+    """
+    if grid is not None and not isinstance(grid, (str, Path, Grid)):
+        cells = list(grid)
+        if not all(isinstance(c, Cell) for c in cells):
+            raise GridError("run() takes a grid file, a Grid or a list of Cells")
+        out = Path(overrides.pop("out", None) or "results")
+        workers = _positive_int("workers", overrides.pop("workers", None) or 1)
+        if overrides:
+            raise GridError(f"with a list of cells, run() takes no {', '.join(sorted(overrides))}")
+        _check_out_dir(out)
+        requested = list(dict.fromkeys(c.algo for c in cells))
+        if references:
+            present = {(c.env_id, c.env_config, c.protocol, c.algo) for c in cells}
+            first: dict[tuple[str, str, EvalProtocol], Cell] = {}
+            for c in cells:
+                first.setdefault((c.env_id, c.env_config, c.protocol), c)
+            for (env_id, env_config, protocol), model in first.items():
+                seed = min(c.seed for c in cells if (c.env_id, c.env_config, c.protocol) == (env_id, env_config, protocol))
+                for ref in REFERENCE_IDS:
+                    if (env_id, env_config, protocol, ref) not in present:
+                        cells.append(Cell(env_id, ref, seed=seed, env_options=dict(model.env_options), protocol=protocol))
+        checked = check_cells(cells, allow_large=yes, workers=workers)
+        return Plan(checked, out, workers, None, requested)
+    made = make_grid(grid, **overrides)
+    _check_out_dir(Path(made.out))
+    cells = made.cells(with_references=references)
+    checked = check_cells(cells, allow_large=yes, workers=made.workers)
+    return Plan(checked, Path(made.out), made.workers, made, made.algo_ids())
+
+
+def _check_out_dir(out: Path) -> None:
+    """Refuse a results directory that cannot hold results, before any work starts (without
+    creating it: bad input leaves nothing behind)."""
+    try:
+        if out.exists() and not out.is_dir():
+            raise GridError(f"the results directory {out} exists and is not a directory")
+        probe = out
+        while not probe.exists():
+            if probe.parent == probe:
+                break
+            probe = probe.parent
+        if not probe.is_dir():
+            raise GridError(f"cannot create the results directory {out}: {probe} is not a directory")
+        if not os.access(probe, os.W_OK | os.X_OK):
+            raise GridError(f"cannot write results into {out}: {probe} is not writable")
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise GridError(f"cannot use {str(out)[:80]} as the results directory: {reason}") from None
+
+
+def execute(
+    plan: Plan,
+    *,
+    resume: bool = True,
+    progress: bool = False,
+    on_done: Callable[[CellOutcome], None] | None = None,
+) -> RunResult:
+    """Run a checked plan and collect its episodes."""
+    outcomes = run_grid(plan.cells, plan.out, workers=plan.workers, resume=resume, on_done=on_done, progress=progress)
+    frames = []
+    for outcome in outcomes:
+        path = outcome.run_dir / EPISODES_FILE
+        if outcome.status in ("ok", "skipped") or (outcome.kept_previous and path.exists()):
+            try:
+                frames.append(pd.read_parquet(path))
+            except Exception as exc:
+                raise ResultsError(f"{path} cannot be read: {exc}") from exc
+    episodes = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+    return RunResult(episodes, outcomes, plan.out)
+
+
+def run(
+    grid: str | Path | Grid | Iterable[Cell] | None = None,
+    *,
+    resume: bool = True,
+    yes: bool = False,
+    progress: bool = False,
+    on_done: Callable[[CellOutcome], None] | None = None,
+    references: bool = True,
+    **overrides: Any,
+) -> RunResult:
+    """Run a grid, exactly as ``offbench run`` does.
+
+    Args:
+        grid: a grid file (TOML), a :class:`~offbench.grid.Grid`, a list of
+            :class:`~offbench.pipeline.Cell`, or None for keyword arguments only (no grid and
+            neither ``envs`` nor ``algos``: the default benchmark, with the quick budget).
+        resume: skip cells that finished before and are unchanged (see the README's "Resume").
+        yes: confirm a grid of more than 1,000 cells or a tuning sweep of more than 1,000
+            candidates.
+        progress: show training progress bars.
+        on_done: called with each cell's outcome as it completes.
+        references: add all-robot and the oracle for every env (needed for the normalised
+            score), once at the first seed, unless the grid has them.
+        **overrides: the CLI's flags as keywords: ``envs``, ``algos``, ``seeds``, ``out``,
+            ``workers``, ``num_traces``, ``budget_fracs``, ``trials``, ``frames``,
+            ``time_limit``, ``quick``, ``env_options`` (a dict), ``algo_options``
+            (``{algo: {key: value}}``). With a list of cells only ``out`` and ``workers``.
+
+    Returns:
+        The grid's episodes table and every cell's outcome. Failed cells do not raise: check
+        ``result.failed``.
+
+    Raises:
+        For bad input, before any work starts: ``GridError``, ``OptionError``,
+        ``UnknownIdError``, ``BrokenEntryError``, ``GridTooLargeError`` or ``ValueError``.
+    """
+    checked = plan(grid, yes=yes, references=references, **overrides)
+    return execute(checked, resume=resume, progress=progress, on_done=on_done)
