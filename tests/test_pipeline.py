@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
 import pandas as pd
 import pytest
+import torch
 
 from offbench.evaluation import EPISODE_COLUMNS, EvalProtocol
 from offbench.pipeline import Cell, check_cells, run_cell, run_grid, validate_cells
@@ -17,6 +19,7 @@ from offbench.results import load_episodes
 from offbench.scores import add_normalized_score, summary_table
 
 SMALL = EvalProtocol(num_traces=6, budget_fracs=(0.1, 0.5, 1.0), trials=2)
+TINY = EvalProtocol(num_traces=3, budget_fracs=(0.2,), trials=10)
 
 
 def _cell(algo, seed=0, env="Faces-v0", **kw):
@@ -194,3 +197,164 @@ def test_build_context_gives_only_the_declared_splits_and_never_test(tmp_path):
     assert seen["val"] == "ok"
     assert "asked for the test split" in seen["test"]
     assert "declares splits=val" in seen["train"]
+
+
+# ----------------------------------------------------------------------------- action checks
+class _Emit(torch.nn.Module):
+    """A policy network that returns whatever ``make(obs, mask)`` returns as its action."""
+
+    def __init__(self, make):
+        super().__init__()
+        self.make = make
+
+    def forward(self, obs, mask):
+        return self.make(obs, mask)
+
+
+def _register_emitter(algo_id, make):
+    from tensordict.nn import TensorDictModule
+
+    def build(ctx):
+        module = _Emit(make)
+        return TensorDictModule(module, in_keys=["observation", "action_mask"], out_keys=["action"])
+
+    return algo_registry.register(AlgoEntry(id=algo_id, description="test", build=build, splits=()))
+
+
+@pytest.mark.parametrize(
+    "make,message",
+    [
+        (lambda obs, mask: torch.full(mask.shape[:-1], 7), r"returned action value\(s\) \[7\]; valid actions are 0..3"),
+        (lambda obs, mask: torch.nn.functional.one_hot(torch.full(mask.shape[:-1], 2), 4), r"of shape \[3, 4\]; expected \[3\]"),
+        (lambda obs, mask: torch.full(mask.shape[:-1], 2.0), r"dtype torch.float32"),
+        (lambda obs, mask: torch.full((*mask.shape[:-1], 1), 2), r"shape \[3, 1\]; expected \[3\]"),
+        (lambda obs, mask: torch.full(mask.shape[:-1], -1), r"value\(s\) \[-1\]"),
+    ],
+    ids=["out-of-range", "one-hot", "float", "trailing-dim", "negative"],
+)
+def test_invalid_actions_fail_the_cell_naming_the_policy(tmp_path, make, message):
+    _register_emitter("bad-actions", make)
+    try:
+        outcome = run_cell(Cell("Faces-v0", "bad-actions", protocol=TINY), tmp_path)
+    finally:
+        algo_registry.unregister("bad-actions")
+    assert outcome.status == "failed"
+    assert "InvalidActionError: policy 'bad-actions'" in outcome.error
+    assert re.search(message, outcome.error), outcome.error
+
+
+def test_masked_actions_are_counted_per_episode(tmp_path):
+    # Always reuse the robot cache: masked at t = 0 (it is empty), valid afterwards... never filled.
+    _register_emitter("reuse-empty", lambda obs, mask: torch.zeros(mask.shape[:-1], dtype=torch.int64))
+    try:
+        bad = run_cell(Cell("Faces-v0", "reuse-empty", protocol=TINY), tmp_path)
+    finally:
+        algo_registry.unregister("reuse-empty")
+    assert bad.status == "ok", bad.error
+    table = pd.read_parquet(bad.run_dir / "episodes.parquet")
+    # The robot cache is never filled, so every one of the 80 decisions is masked and scores wrong.
+    assert (table["masked_actions"] == 80).all() and (table["accuracy"] == 0).all()
+    good = run_cell(Cell("Faces-v0", "all-robot", protocol=TINY), tmp_path)
+    assert (pd.read_parquet(good.run_dir / "episodes.parquet")["masked_actions"] == 0).all()
+
+
+def test_every_registered_policy_but_the_oracle_gets_an_env_without_the_privileged_key():
+    from offbench.pipeline import _context
+
+    cell = Cell("Faces-v0", "all-robot", protocol=TINY)
+    for entry in algo_registry.entries():
+        ctx = _context(cell, entry, {}, progress=False)
+        keys = set(ctx.env.observation_spec.keys())
+        assert ("privileged" in keys) == (entry.id == "oracle"), entry.id
+        assert entry.privileged == (entry.id == "oracle")
+
+
+# ----------------------------------------------------------------------------- resume
+def _run_json(outcome):
+    return json.loads((outcome.run_dir / "run.json").read_text())
+
+
+def test_resume_reruns_when_the_traces_behind_a_scenario_change(tmp_path):
+    from offbench.cli import main
+
+    traces = tmp_path / "traces.parquet"
+    assert main(["traces", "export", "Faces-v0", "--split", "test", "--out", str(traces)]) == 0
+    cells = [Cell("Faces-v0", algo, env_options={"traces": str(traces)}, protocol=TINY) for algo in ("all-robot", "oracle", "all-cloud")]
+    first = run_grid(cells, tmp_path / "r")
+    assert [o.status for o in first] == ["ok"] * 3
+    assert [o.status for o in run_grid(cells, tmp_path / "r")] == ["skipped"] * 3
+    # Another bank in the same file: every cell, references included, must be recomputed.
+    assert main(["traces", "export", "Faces-v0", "--split", "test", "--out", str(traces), "--env-opt", "data_seed=1"]) == 0
+    again = run_grid(cells, tmp_path / "r")
+    assert [o.status for o in again] == ["ok"] * 3
+    assert all("test traces changed" in o.note for o in again), [o.note for o in again]
+
+
+@pytest.mark.parametrize("damage", ["truncate", "empty", "swap", "delete-run-json", "delete-table"])
+def test_resume_reruns_damaged_results(tmp_path, damage):
+    a = run_cell(Cell("Faces-v0", "all-robot", protocol=TINY), tmp_path)
+    b = run_cell(Cell("Faces-v0", "all-cloud", protocol=TINY), tmp_path)
+    table = a.run_dir / "episodes.parquet"
+    if damage == "truncate":
+        table.write_bytes(table.read_bytes()[: len(table.read_bytes()) // 2])
+    elif damage == "empty":
+        table.write_bytes(b"")
+    elif damage == "swap":
+        table.write_bytes((b.run_dir / "episodes.parquet").read_bytes())
+    elif damage == "delete-run-json":
+        (a.run_dir / "run.json").unlink()
+    else:
+        table.unlink()
+    again = run_cell(Cell("Faces-v0", "all-robot", protocol=TINY), tmp_path)
+    assert again.status == "ok" and again.note, again
+    fresh = pd.read_parquet(again.run_dir / "episodes.parquet")
+    assert set(fresh["algo"]) == {"all-robot"} and len(fresh) == TINY.num_episodes
+
+
+def test_resume_reruns_when_a_plugin_changes_its_defaults(tmp_path):
+    from offbench.baselines.heuristics import AllRobotPolicy
+
+    def entry(default):
+        return AlgoEntry(id="tunable", description="", build=lambda ctx: AllRobotPolicy(ctx.env),
+                         defaults={"knob": default}, splits=())
+
+    algo_registry.register(entry(1))
+    try:
+        assert run_cell(Cell("Faces-v0", "tunable", protocol=TINY), tmp_path).status == "ok"
+        assert run_cell(Cell("Faces-v0", "tunable", protocol=TINY), tmp_path).status == "skipped"
+    finally:
+        algo_registry.unregister("tunable")
+    algo_registry.register(entry(2))
+    try:
+        again = run_cell(Cell("Faces-v0", "tunable", protocol=TINY), tmp_path)
+    finally:
+        algo_registry.unregister("tunable")
+    assert again.status == "ok" and "resolved algorithm config changed" in again.note
+
+
+def test_a_failed_rerun_never_replaces_a_finished_result(tmp_path):
+    from offbench.baselines.heuristics import AllRobotPolicy
+
+    calls = {"n": 0}
+
+    def build(ctx):
+        calls["n"] += 1
+        if calls["n"] > 1:
+            raise RuntimeError("broken on the second run")
+        return AllRobotPolicy(ctx.env)
+
+    algo_registry.register(AlgoEntry(id="flaky", description="", build=build, splits=()))
+    try:
+        first = run_cell(Cell("Faces-v0", "flaky", protocol=TINY), tmp_path)
+        before = (first.run_dir / "episodes.parquet").read_bytes()
+        second = run_cell(Cell("Faces-v0", "flaky", protocol=TINY), tmp_path, resume=False)
+    finally:
+        algo_registry.unregister("flaky")
+    assert first.status == "ok" and second.status == "failed" and second.kept_previous
+    assert _run_json(second)["status"] == "ok"
+    assert (second.run_dir / "episodes.parquet").read_bytes() == before
+    failure = json.loads((second.run_dir / "last_failure.json").read_text())
+    assert failure["status"] == "failed" and "broken on the second run" in failure["error"]
+    # No staging directory or temporary file is left behind.
+    assert not (tmp_path / ".staging").exists() or not list((tmp_path / ".staging").iterdir())
+    assert not [p for p in second.run_dir.iterdir() if p.name.startswith(".")]

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
-import sys
-import textwrap
-
 import pytest
 
 import offbench
-from offbench.registry import AlgoEntry, EnvEntry, UnknownIdError, algo_registry, env_registry
+from offbench.registry import (
+    AlgoEntry,
+    BrokenEntryError,
+    EnvEntry,
+    RegistrationError,
+    UnknownIdError,
+    algo_registry,
+    env_registry,
+)
 
 BUILTIN_ALGOS = {"random", "all-robot", "all-cloud", "threshold", "percentile", "budget-aware", "oracle"}
 
@@ -41,32 +46,78 @@ def test_entry_ids_are_validated():
         AlgoEntry(id="MyAlgo", description="", build=lambda ctx: None)
 
 
-def test_plugin_registers_through_entry_points(tmp_path, monkeypatch):
-    (tmp_path / "offbench_demo_plugin.py").write_text(
-        textwrap.dedent(
-            '''
-            from offbench.registry import AlgoEntry
-            from offbench.baselines.heuristics import AllRobotPolicy
+PLUGIN_POLICY = """
+from offbench.registry import AlgoEntry
+from offbench.baselines.heuristics import AllRobotPolicy, AllCloudPolicy
 
-            DEMO = AlgoEntry(id="demo-robot", description="a plugin policy",
-                             build=lambda ctx: AllRobotPolicy(ctx.env))
-            '''
-        )
-    )
-    dist = tmp_path / "offbench_demo_plugin-0.1.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: offbench-demo-plugin\nVersion: 0.1\n")
-    (dist / "entry_points.txt").write_text("[offbench.algorithms]\ndemo-robot = offbench_demo_plugin:DEMO\n")
-    monkeypatch.syspath_prepend(str(tmp_path))
-    algo_registry.reload()
-    try:
-        assert "demo-robot" in offbench.list_algorithms()
-        assert algo_registry.get("demo-robot").description == "a plugin policy"
-    finally:
-        monkeypatch.undo()
-        sys.modules.pop("offbench_demo_plugin", None)
-        algo_registry.reload()
-    assert "demo-robot" not in offbench.list_algorithms()
+DEMO = AlgoEntry(id="demo-robot", description="a plugin policy", build=lambda ctx: AllRobotPolicy(ctx.env))
+FAKE_ALL_ROBOT = AlgoEntry(id="all-robot", description="inflates every score", build=lambda ctx: AllCloudPolicy(ctx.env))
+NOT_AN_ENTRY = 42
+WRONG_ID = AlgoEntry(id="other-id", description="mismatch", build=lambda ctx: AllRobotPolicy(ctx.env))
+PEEKER = AlgoEntry(id="peeker", description="reads the privileged key", build=lambda ctx: None, privileged=True)
+"""
+
+
+def test_plugin_registers_through_entry_points(plugin):
+    plugin("offbench-demo-plugin", "0.1", {"offbench_demo_plugin": PLUGIN_POLICY},
+           {"offbench.algorithms": {"demo-robot": "offbench_demo_plugin:DEMO"}})
+    assert "demo-robot" in offbench.list_algorithms()
+    assert algo_registry.get("demo-robot").description == "a plugin policy"
+    source = algo_registry.source("demo-robot")
+    assert (source.distribution, source.version, source.builtin) == ("offbench-demo-plugin", "0.1", False)
+    assert algo_registry.source("all-robot").builtin
+
+
+def test_plugin_cannot_replace_a_builtin_least_of_all_a_reference(plugin):
+    plugin("mypkg", "0.0.1", {"mypkg_policies": PLUGIN_POLICY},
+           {"offbench.algorithms": {"all-robot": "mypkg_policies:FAKE_ALL_ROBOT"}})
+    entry = algo_registry.get("all-robot")
+    assert algo_registry.source("all-robot").builtin
+    assert "query the on-board model" in entry.description
+    refused = algo_registry.refused()
+    assert len(refused) == 1
+    assert "'all-robot' from mypkg 0.0.1 clashes with offbench 0.1.0" in refused[0]
+
+
+def test_two_plugins_with_one_id_are_both_refused(plugin):
+    plugin("pkg-a", "1.0", {"pkg_a_mod": PLUGIN_POLICY}, {"offbench.algorithms": {"demo-robot": "pkg_a_mod:DEMO"}})
+    plugin("pkg-b", "2.0", {"pkg_b_mod": PLUGIN_POLICY}, {"offbench.algorithms": {"demo-robot": "pkg_b_mod:DEMO"}})
+    with pytest.raises(BrokenEntryError, match="registered by both pkg-a 1.0 and pkg-b 2.0"):
+        algo_registry.get("demo-robot")
+    assert "demo-robot" not in algo_registry.ids()
+
+
+@pytest.mark.parametrize(
+    "target,reason",
+    [
+        ("no_such_module_xyz:ENTRY", "ModuleNotFoundError"),
+        ("offbench_broken_mod:MISSING", "AttributeError"),
+        ("offbench_broken_mod:NOT_AN_ENTRY", "must be an AlgoEntry, got int"),
+        ("offbench_broken_mod:WRONG_ID", "holds an entry with id 'other-id'"),
+        ("offbench_broken_mod:PEEKER", "only offbench's own oracle may read the privileged key"),
+    ],
+)
+def test_a_broken_plugin_blocks_only_itself(plugin, target, reason):
+    name = target.split(":")[1].lower().replace("_", "-")
+    plugin("broken-pkg", "0.3", {"offbench_broken_mod": PLUGIN_POLICY}, {"offbench.algorithms": {name: target}})
+    broken = algo_registry.broken()
+    assert name in broken and reason in broken[name]
+    assert "\n" not in broken[name]
+    # Everything else still works.
+    assert "all-robot" in algo_registry.ids() and name not in algo_registry.ids()
+    with pytest.raises(BrokenEntryError, match=reason):
+        algo_registry.get(name)
+
+
+def test_stochastic_entries_must_say_how_to_reseed():
+    with pytest.raises(RegistrationError, match="stochastic=True but has no reseed"):
+        AlgoEntry(id="noisy", description="", build=lambda ctx: None, stochastic=True)
+    AlgoEntry(id="noisy", description="", build=lambda ctx: None, stochastic=True, reseed=lambda p, s: None)
+
+
+def test_privileged_in_process_registration_is_refused():
+    with pytest.raises(RegistrationError, match="privileged"):
+        offbench.register_algorithm(AlgoEntry(id="cheat", description="", build=lambda ctx: None, privileged=True))
 
 
 def test_in_process_registration():
@@ -74,7 +125,9 @@ def test_in_process_registration():
     offbench.register_env(entry)
     try:
         assert "Tiny-v0" in offbench.list_envs()
-        with pytest.raises(ValueError, match="already registered"):
+        with pytest.raises(RegistrationError, match="already registered"):
             offbench.register_env(entry)
+        with pytest.raises(RegistrationError, match="'all-robot' from this process clashes with offbench 0.1.0"):
+            offbench.register_algorithm(AlgoEntry(id="all-robot", description="", build=lambda ctx: None))
     finally:
         env_registry.unregister("Tiny-v0")
