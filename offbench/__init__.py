@@ -5,6 +5,10 @@ The Python entry points most users need::
     import offbench
     env = offbench.make_env("Faces-v0", num_envs=8, seed=0, split="test")
     offbench.list_envs(), offbench.list_algorithms()
+    result = offbench.run(envs=["Faces-v0"], algos=["all-cloud"], seeds=[0], out="runs/demo")
+    offbench.summary(result.episodes)
+
+docs/api.md documents the API.
 """
 
 from __future__ import annotations
@@ -35,8 +39,32 @@ __all__ = [
     "register_env",
     "register_algorithm",
     "SPLITS",
+    "run",
+    "load_results",
+    "summary",
     "__version__",
 ]
+
+def run(*args, **kwargs):
+    """Run a grid exactly as ``offbench run`` does (see :func:`offbench.api.run` and docs/api.md)."""
+    from .api import run as _run
+
+    return _run(*args, **kwargs)
+
+
+def load_results(results_dir):
+    """Every finished run under a directory, and what was left out (see docs/api.md)."""
+    from .results import load_results as _load
+
+    return _load(results_dir)
+
+
+def summary(episodes):
+    """The one aggregation of episodes into policy scores (the CLI summary's table)."""
+    from .scores import summary_table
+
+    return summary_table(episodes)
+
 
 def list_envs() -> list[str]:
     """Ids of every registered env."""

@@ -1,0 +1,73 @@
+"""Training budgets mean what they say: full by default, quick on request, flags override only themselves."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from offbench import api
+from offbench.building import resolve_algo_config
+from offbench.grid import QUICK_TRAIN
+from offbench.pipeline import _train_budget
+from offbench.registry import algo_registry
+
+ROOT = Path(__file__).resolve().parents[1]
+LEARNERS = [e.id for e in algo_registry.entries() if e.learns]
+
+
+def _learner_configs(plan):
+    out = {}
+    for checked in plan.cells:
+        entry = algo_registry.get(checked.cell.algo)
+        if entry.learns:
+            config = resolve_algo_config(entry, checked.cell.algo_options, checked.cell.env_id)
+            out[checked.cell.algo] = (config, _train_budget(entry, checked.cell, config)["name"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def learner():
+    assert LEARNERS, "no learning algorithm is registered"
+    return LEARNERS[0]
+
+
+def test_naming_a_learner_trains_it_with_its_full_default_budget(tmp_path, learner):
+    plan = api.plan(envs=["Faces-v0"], algos=[learner], seeds=[0], out=tmp_path)
+    config, name = _learner_configs(plan)[learner]
+    entry = algo_registry.get(learner)
+    assert config["frames"] == entry.defaults["frames"] and name == "default"
+    assert config.get("time_limit") == entry.defaults.get("time_limit")
+
+
+def test_quick_selects_the_quick_budget(tmp_path, learner):
+    plan = api.plan(envs=["Faces-v0"], algos=[learner], seeds=[0], out=tmp_path, quick=True)
+    config, name = _learner_configs(plan)[learner]
+    assert config["frames"] == QUICK_TRAIN["frames"] and name == "quick"
+
+
+def test_frames_and_time_limit_each_override_only_themselves(tmp_path, learner):
+    entry = algo_registry.get(learner)
+    limited = _learner_configs(api.plan(envs=["Faces-v0"], algos=[learner], seeds=[0], out=tmp_path, time_limit=123.0))
+    config, name = limited[learner]
+    assert config["time_limit"] == 123.0 and config["frames"] == entry.defaults["frames"] and name == "custom"
+    framed = _learner_configs(api.plan(envs=["Faces-v0"], algos=[learner], seeds=[0], out=tmp_path, frames=5000))
+    config, name = framed[learner]
+    assert config["frames"] == 5000 and config.get("time_limit") == entry.defaults.get("time_limit")
+    quick_limited = _learner_configs(
+        api.plan(envs=["Faces-v0"], algos=[learner], seeds=[0], out=tmp_path, quick=True, time_limit=50.0)
+    )
+    config, _ = quick_limited[learner]
+    assert config["frames"] == QUICK_TRAIN["frames"] and config["time_limit"] == 50.0
+
+
+def test_the_default_benchmark_and_its_grid_file_use_the_quick_budget(tmp_path):
+    default = api.make_grid()
+    assert default.budget == "quick" and default.seeds == [0, 1, 2]
+    assert set(default.envs) == {"Faces-v0", "Faces-Staged-v0"} and default.algos == ["all"]
+    from_file = api.make_grid(ROOT / "benchmarks" / "grids" / "default.toml")
+    assert from_file.budget == "quick" and from_file.train_options() == QUICK_TRAIN
+    full = api.make_grid(ROOT / "benchmarks" / "grids" / "full.toml")
+    assert full.budget == "default" and full.train_options() == {}
+    # Naming an env or a policy leaves the default benchmark: full budgets.
+    assert api.make_grid(envs=["Faces-v0"]).budget == "default"
