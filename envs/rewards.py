@@ -1,7 +1,8 @@
 """Reward model of the offloading MDP: r_t = -alpha * loss(y_t, yhat_t) - beta * cost(a_t).
 
-Two presets come from REFERENCE.md: ``paper-code`` (the weights the published code ran, the
-default) and ``paper-text`` (the weights the paper's text states). Losses are functions of the
+Two presets: ``paper-code`` (the weights the paper's published code ran: loss weight 10, costs
+0/0/1/5; the default) and ``paper-text`` (the weights the paper's text states: alpha 1, beta 7,
+costs 0/0/0.4/8; with them one cloud query outweighs any misclassification it could fix). Losses are functions of the
 output prediction, its confidence and the label; an empty cache outputs "no prediction", which is
 always wrong under the zero-one loss and a uniform guess under cross-entropy.
 """
