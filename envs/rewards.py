@@ -67,8 +67,10 @@ class RewardModel:
             raise ValueError(f"costs needs one value per action (4), got {len(self.costs)}")
         if any(not math.isfinite(c) or c < 0 for c in self.costs):
             raise ValueError(f"costs must be finite and non-negative, got {self.costs}")
-        if self.alpha < 0 or self.beta < 0:
-            raise ValueError("alpha and beta must be non-negative")
+        for name in ("alpha", "beta"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if self.loss not in LOSSES:
             raise ValueError(f"unknown loss {self.loss!r}; choose one of {sorted(LOSSES)}")
         object.__setattr__(self, "costs", tuple(float(c) for c in self.costs))
