@@ -358,3 +358,19 @@ def test_a_failed_rerun_never_replaces_a_finished_result(tmp_path):
     # No staging directory or temporary file is left behind.
     assert not (tmp_path / ".staging").exists() or not list((tmp_path / ".staging").iterdir())
     assert not [p for p in second.run_dir.iterdir() if p.name.startswith(".")]
+
+
+def test_every_split_a_cell_uses_is_validated_before_work(tmp_path):
+    from offbench.cli import main
+    from offbench.envs.traces import TraceFileError
+
+    for split in ("test", "val"):
+        assert main(["traces", "export", "Faces-v0", "--split", split, "--out", str(tmp_path / f"t_{split}.parquet")]) == 0
+    (tmp_path / "t_val.parquet").write_bytes(b"not parquet")
+    options = {"traces": str(tmp_path / "t_{split}.parquet")}
+    # all-robot reads the test split only: fine. threshold tunes on val: refused up front.
+    check_cells([Cell("Faces-v0", "all-robot", env_options=options, protocol=TINY)])
+    with pytest.raises(TraceFileError, match=r"val split.*t_val.parquet"):
+        check_cells([Cell("Faces-v0", "all-robot", env_options=options, protocol=TINY),
+                     Cell("Faces-v0", "threshold", env_options=options, protocol=TINY)])
+    assert not (tmp_path / "out").exists()
