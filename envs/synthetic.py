@@ -7,6 +7,8 @@ and a unit-norm embedding per segment. It is not a benchmark scenario; it exerci
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .traces import TraceBank
@@ -39,7 +41,11 @@ def synthetic_bank(
 
     Returns:
         A :class:`TraceBank` whose provenance says ``generator="offbench.synthetic"``.
+
+    Raises:
+        ValueError: naming the first argument out of range.
     """
+    _check_args(num_traces, horizon, num_classes, seed, robot_accuracy, segment_mean, embedding_dim)
     g = torch.Generator().manual_seed(seed)
     new_segment = torch.rand(num_traces, horizon, generator=g) < 1.0 / segment_mean
     new_segment[:, 0] = True
@@ -77,3 +83,28 @@ def synthetic_bank(
         embedding=embedding,
         provenance={"generator": "offbench.synthetic", "version": 1, "seed": seed},
     )
+
+
+def _check_args(
+    num_traces: int,
+    horizon: int,
+    num_classes: int,
+    seed: int,
+    robot_accuracy: float,
+    segment_mean: float,
+    embedding_dim: int,
+) -> None:
+    for name, value, low in (
+        ("num_traces", num_traces, 1),
+        ("horizon", horizon, 1),
+        ("num_classes", num_classes, 1),
+        ("seed", seed, 0),
+        ("embedding_dim", embedding_dim, 1),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if not 0.0 <= robot_accuracy <= 1.0:
+        raise ValueError(f"robot_accuracy must lie in [0, 1], got {robot_accuracy!r}")
+    # A new segment starts with probability 1 / segment_mean, so the mean length is at least 1.
+    if not (math.isfinite(segment_mean) and segment_mean >= 1.0):
+        raise ValueError(f"segment_mean must be a finite number >= 1, got {segment_mean!r}")

@@ -8,12 +8,18 @@ embedding of the input that the env uses to measure how far the current input is
 cached prediction was made on.
 
 Banks round-trip through Parquet (one row per ``(trace_id, t)``) so that users can bring recorded
-traces; the file's metadata records where the bank came from.
+traces; the file's metadata records where the bank came from. Every scenario that replays files
+reads them with :func:`load_split_traces`, so a ``{split}`` placeholder, the warning when one file
+serves every split, and the checks of the labels mean the same everywhere. :meth:`TraceBank.digest`
+fingerprints a bank's content (for resuming a run on the same traces).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,10 +30,24 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-__all__ = ["TraceBank", "TraceFileError", "METADATA_KEY"]
+from ..atomic import atomic_write
+
+__all__ = [
+    "TraceBank",
+    "TraceFileError",
+    "METADATA_KEY",
+    "SPLITS",
+    "SPLIT_PLACEHOLDER",
+    "check_trace_path",
+    "load_split_traces",
+]
 
 #: Key of the JSON blob offbench stores in a traces file's Parquet schema metadata.
 METADATA_KEY = b"offbench"
+#: The splits of every scenario: "train" for learning, "val" for tuning, "test" for evaluation.
+SPLITS = ("train", "val", "test")
+#: The one placeholder a traces path may hold; it is replaced by the split's name.
+SPLIT_PLACEHOLDER = "{split}"
 
 _REQUIRED_COLUMNS: dict[str, str] = {
     "trace_id": "integer",
@@ -40,6 +60,21 @@ _REQUIRED_COLUMNS: dict[str, str] = {
 }
 _FEATURE_PREFIX = "feat_"
 _EMBEDDING_PREFIX = "emb_"
+_CLASS_COLUMNS = ("label", "robot_pred", "cloud_pred")
+_PLACEHOLDER = re.compile(r"\{[^{}]*\}")
+# The tensors :meth:`TraceBank.digest` covers, in order. An optional field that is None adds
+# nothing, so adding a new optional field leaves the digests of banks without it unchanged.
+_DIGEST_TENSORS = (
+    "label",
+    "robot_pred",
+    "robot_conf",
+    "cloud_pred",
+    "cloud_conf",
+    "features",
+    "embedding",
+    "trace_ids",
+)
+_DIGEST_VERSION = b"offbench.TraceBank.digest/1"
 
 
 class TraceFileError(ValueError):
@@ -122,24 +157,6 @@ class TraceBank:
         """Steps per trace ``T``."""
         return int(self.label.shape[1])
 
-    def subset(self, rows: torch.Tensor | list[int]) -> TraceBank:
-        """The bank restricted to the given rows (trace ids are kept)."""
-        rows = torch.as_tensor(rows, dtype=torch.int64)
-        return TraceBank(
-            label=self.label[rows],
-            robot_pred=self.robot_pred[rows],
-            robot_conf=self.robot_conf[rows],
-            cloud_pred=self.cloud_pred[rows],
-            cloud_conf=self.cloud_conf[rows],
-            features=self.features[rows],
-            feature_names=self.feature_names,
-            num_classes=self.num_classes,
-            embedding=None if self.embedding is None else self.embedding[rows],
-            distance_scale=self.distance_scale,
-            trace_ids=self.trace_ids[rows],
-            provenance=dict(self.provenance),
-        )
-
     def pairwise_distance(self) -> torch.Tensor:
         """Scaled squared distances between the embeddings of every pair of steps of a trace.
 
@@ -161,6 +178,41 @@ class TraceBank:
         out = torch.cat(chunks).contiguous()
         object.__setattr__(self, "_pairwise", out)
         return out
+
+    def digest(self) -> str:
+        """A SHA-256 fingerprint of the bank's content, stable across processes and machines.
+
+        It covers every tensor (values, dtype and shape, in little-endian byte order), the feature
+        names, ``num_classes``, ``distance_scale`` and the trace ids; not the provenance, so a bank
+        read back from its traces file has the digest of the bank that was written.
+
+        Returns:
+            64 hexadecimal characters.
+        """
+        h = hashlib.sha256(_DIGEST_VERSION)
+
+        def put(key: str, payload: bytes | memoryview) -> None:
+            # Length-prefixed records, so that no two different banks can feed the same bytes.
+            name = key.encode()
+            h.update(len(name).to_bytes(8, "little"))
+            h.update(name)
+            h.update(len(payload).to_bytes(8, "little"))
+            h.update(payload)
+
+        for name in _DIGEST_TENSORS:
+            tensor = getattr(self, name)
+            if tensor is None:
+                continue
+            array = tensor.detach().cpu().numpy()
+            array = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
+            put(f"{name}.dtype", array.dtype.str.encode())
+            put(f"{name}.shape", json.dumps(list(array.shape)).encode())
+            # Flattened first: a view with a zero in its shape (no features) cannot be cast.
+            put(name, memoryview(array.reshape(-1)).cast("B"))
+        put("feature_names", json.dumps(list(self.feature_names)).encode())
+        put("num_classes", str(int(self.num_classes)).encode())
+        put("distance_scale", float(self.distance_scale).hex().encode())
+        return h.hexdigest()
 
     # ---------------------------------------------------------------- parquet
     def to_frame(self) -> pd.DataFrame:
@@ -198,16 +250,23 @@ class TraceBank:
         }
 
     def to_parquet(self, path: str | Path, extra_metadata: dict[str, Any] | None = None) -> Path:
-        """Write the bank to a Parquet file (atomically: temp file, then rename).
+        """Write the bank to a Parquet file, atomically (a reader never sees a partial file).
 
         Args:
-            path: destination file.
+            path: destination file (its directory is created if needed).
             extra_metadata: merged into the JSON metadata (the env adds its dynamics there).
 
         Returns:
             The path written.
+
+        Raises:
+            TraceFileError: if ``path`` is a directory.
         """
         path = Path(path)
+        if path.is_dir():
+            raise TraceFileError(
+                f"{path} is a directory; give a file name such as {path / 'traces.parquet'}"
+            )
         meta = self.metadata()
         if extra_metadata:
             meta.update(extra_metadata)
@@ -215,11 +274,7 @@ class TraceBank:
         schema_meta = dict(table.schema.metadata or {})
         schema_meta[METADATA_KEY] = json.dumps(meta, sort_keys=True).encode()
         table = table.replace_schema_metadata(schema_meta)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        pq.write_table(table, tmp)
-        tmp.replace(path)
-        return path
+        return atomic_write(path, lambda tmp: pq.write_table(table, tmp))
 
     @classmethod
     def from_parquet(cls, path: str | Path) -> TraceBank:
@@ -228,6 +283,10 @@ class TraceBank:
         The file needs the columns ``trace_id, t, label, robot_pred, robot_conf, cloud_pred,
         cloud_conf`` (integers and floats as named), any number of ``feat_<name>`` float columns
         and optionally ``emb_<i>`` embedding columns; every trace must have the steps ``0..T-1``.
+        Labels and predictions are class ids ``0..K-1``: with ``num_classes`` in the metadata
+        (key ``offbench``, JSON) ``K`` is that, and a value outside is refused; without it they
+        must take exactly the values ``0..K-1`` for ``K`` distinct values, since a gap (say a
+        label 99 among labels 0..11) would otherwise silently make 100 classes.
 
         Raises:
             TraceFileError: naming the missing or mistyped column, or the inconsistency found.
@@ -262,7 +321,7 @@ class TraceBank:
             if not ok:
                 raise TraceFileError(f"{source}: column {column!r} must be {kind}, got {dtype}")
         feature_cols = [c for c in frame.columns if c.startswith(_FEATURE_PREFIX)]
-        emb_cols = sorted(c for c in frame.columns if c.startswith(_EMBEDDING_PREFIX))
+        emb_cols = sorted((c for c in frame.columns if c.startswith(_EMBEDDING_PREFIX)), key=_embedding_order)
         for column in feature_cols + emb_cols:
             if not pd.api.types.is_numeric_dtype(frame[column].dtype):
                 raise TraceFileError(
@@ -287,12 +346,7 @@ class TraceBank:
             return torch.from_numpy(np.array(values, copy=True)).to(dtype)
 
         label = grid("label", torch.int64)
-        num_classes = int(
-            meta.get(
-                "num_classes",
-                1 + max(int(frame[c].max()) for c in ("label", "robot_pred", "cloud_pred")),
-            )
-        )
+        num_classes = _num_classes(frame, meta, source)
         if feature_cols:
             features = torch.from_numpy(
                 np.array(frame[feature_cols].to_numpy(np.float32).reshape(len(ids), horizon, -1))
@@ -323,3 +377,102 @@ class TraceBank:
             )
         except ValueError as exc:
             raise TraceFileError(f"{source}: {exc}") from exc
+
+
+def _embedding_order(column: str) -> tuple[int, int | str]:
+    # emb_2 before emb_10: numeric suffixes in numeric order, then any others by name.
+    suffix = column[len(_EMBEDDING_PREFIX) :]
+    return (0, int(suffix)) if suffix.isdigit() else (1, suffix)
+
+
+def _num_classes(frame: pd.DataFrame, meta: dict[str, Any], source: str) -> int:
+    """The number of classes of a traces frame, refusing labels or predictions that do not fit it."""
+    if "num_classes" in meta:
+        declared = meta["num_classes"]
+        if isinstance(declared, bool) or not isinstance(declared, int) or declared < 1:
+            raise TraceFileError(
+                f"{source}: metadata 'num_classes' must be an integer >= 1, got {declared!r}"
+            )
+        for column in _CLASS_COLUMNS:
+            values = frame[column].to_numpy()
+            outside = np.unique(values[(values < 0) | (values >= declared)])
+            if len(outside):
+                raise TraceFileError(
+                    f"{source}: column {column!r} has values outside 0..{declared - 1} "
+                    f"(num_classes = {declared} in the metadata): {outside[:5].tolist()}"
+                )
+        return declared
+    seen = np.unique(np.concatenate([frame[c].to_numpy() for c in _CLASS_COLUMNS]))
+    count = len(seen)
+    if np.array_equal(seen, np.arange(count)):
+        return count
+    for column in _CLASS_COLUMNS:
+        values = frame[column].to_numpy()
+        outside = np.unique(values[(values < 0) | (values >= count)])
+        if len(outside):
+            break
+    raise TraceFileError(
+        f"{source}: labels and predictions take {count} distinct values, so without 'num_classes' "
+        f"in the file's metadata they must be exactly 0..{count - 1}, but column {column!r} has "
+        f"{outside[:5].tolist()}; set 'num_classes' in the file's 'offbench' metadata (JSON) to the "
+        "number of classes"
+    )
+
+
+def check_trace_path(path: str | Path) -> str:
+    """A traces path as text, refusing any ``{...}`` placeholder but ``{split}``.
+
+    Args:
+        path: a traces file, possibly with ``{split}`` to select one file per split.
+
+    Returns:
+        ``str(path)``.
+
+    Raises:
+        TraceFileError: naming the placeholder that is not ``{split}`` (a typo such as ``{splt}``
+            would otherwise be read as part of a file name).
+    """
+    text = str(path)
+    other = [p for p in _PLACEHOLDER.findall(text) if p != SPLIT_PLACEHOLDER]
+    if other:
+        raise TraceFileError(
+            f"traces path {text!r} has the placeholder {other[0]}; the only placeholder is "
+            f"{SPLIT_PLACEHOLDER}, replaced by the split's name"
+        )
+    return text
+
+
+def load_split_traces(path: str | Path, split: str) -> TraceBank:
+    """Read the traces a scenario replays on ``split``.
+
+    A ``{split}`` placeholder in the path selects one file per split (``traces_{split}.parquet``
+    reads ``traces_val.parquet`` for ``split="val"``); it is substituted as plain text, never with
+    ``str.format``. A path without it is one file for every split: the test split reads it, and
+    the train and val splits replay the same traces with a warning, since tuning or training on
+    them would then touch the test traces.
+
+    Args:
+        path: the traces file (``offbench traces export`` format), with or without ``{split}``.
+        split: ``"train"``, ``"val"`` or ``"test"``.
+
+    Returns:
+        The bank (see :meth:`TraceBank.from_parquet` for what is checked).
+
+    Raises:
+        ValueError: for an unknown split.
+        TraceFileError: for a placeholder other than ``{split}``, or a file that is missing or
+            does not hold valid traces.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
+    text = check_trace_path(path)
+    if SPLIT_PLACEHOLDER in text:
+        return TraceBank.from_parquet(text.replace(SPLIT_PLACEHOLDER, split))
+    if split != "test":
+        warnings.warn(
+            f"traces={text!r} has no '{SPLIT_PLACEHOLDER}' placeholder, so the {split} split replays the "
+            "same traces as the test split; give one file per split (e.g. traces_{split}.parquet) to "
+            "keep tuning and training off the test traces",
+            stacklevel=3,
+        )
+    return TraceBank.from_parquet(text)

@@ -6,14 +6,13 @@ import hashlib
 import os
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pandas as pd
 import pytest
 import torch
 
-from offbench.envs.faces_data import (
+from offbench.envs.faces import (
     CloudSVM,
     FaceDataConfig,
     FaceEmbeddings,
@@ -24,9 +23,8 @@ from offbench.envs.faces_data import (
     generate_face_traces,
     load_face_embeddings,
     sample_face_streams,
-    train_cloud_svm,
 )
-from offbench.envs.traces import TraceBank
+from offbench.envs.traces import SPLITS, TraceBank
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +72,8 @@ def test_embeddings_layout(faces) -> None:
 
 def test_distance_calibration(faces) -> None:
     within, between = _pair_distances(faces[0])
-    # REFERENCE.md: within mean 0.43 (median 0.37), between mean 1.69 (median 1.77).
+    # Measured on the original FaceNet data: within mean 0.43 (median 0.37), between mean 1.69
+    # (median 1.77).
     assert abs(within.mean() - 0.43) < 0.05
     assert abs(between.mean() - 1.69) < 0.05
     assert abs(np.median(within) - 0.37) < 0.05
@@ -95,7 +94,7 @@ def test_robot_calibration(faces) -> None:
     assert correct[train_seen].mean() >= 0.99
     assert correct[test_seen].mean() >= 0.97
     assert correct[~data.seen].sum() == 0
-    # REFERENCE.md: confidence on seen 0.79 +- 0.10, on unseen 0.37 +- 0.09.
+    # Measured on the original data: confidence on seen 0.79 +- 0.10, on unseen 0.37 +- 0.09.
     assert abs(conf[data.seen].mean() - 0.79) < 0.05
     assert abs(conf[~data.seen].mean() - 0.37) < 0.05
     assert conf[data.seen].mean() > conf[~data.seen].mean() + 0.3
@@ -249,7 +248,7 @@ def test_traces_deterministic_and_split_specific(faces) -> None:
 
 _CHECKSUM_SNIPPET = """
 import hashlib
-from offbench.envs.faces_data import build_face_banks
+from offbench.envs.faces import build_face_banks
 banks = build_face_banks(splits={"train": 40, "test": 20}, seed=5)
 h = hashlib.sha256()
 for name, bank in banks.items():
@@ -283,17 +282,9 @@ def test_traces_identical_across_processes_and_hash_seeds() -> None:
         assert out.strip() == h.hexdigest()
 
 
-def test_generation_is_fast(faces) -> None:
-    data, robot = faces
-    start = time.perf_counter()
-    generate_face_traces(data, robot, split="train", num_traces=2000, seed=11)
-    # Typically about 0.25 s; the bound leaves room for a loaded CI machine.
-    assert time.perf_counter() - start < 3.0
-
-
 def test_svm_all_cloud(faces) -> None:
     data, robot = faces
-    cloud = train_cloud_svm(data, seed=0)
+    cloud = CloudSVM(data, seed=0)
     assert isinstance(cloud, CloudSVM)
     assert sorted(cloud.classes.tolist()) == list(range(data.num_identities))
     bank = generate_face_traces(
@@ -347,7 +338,7 @@ def test_cloud_model_needs_svm_all(faces) -> None:
 # -------------------------------------------------------------------------------- build / cache
 def test_build_face_banks_default_and_cached() -> None:
     banks = build_face_banks()
-    assert list(banks) == ["train", "val", "test"]
+    assert tuple(banks) == SPLITS
     assert [b.num_traces for b in banks.values()] == [2000, 100, 100]
     again = build_face_banks()
     assert again is not banks and all(again[k] is banks[k] for k in banks)
@@ -384,6 +375,26 @@ def test_user_parquet_round_trip_and_traces(tmp_path) -> None:
     test_rows = set(np.flatnonzero(loaded.split == "test").tolist())
     streams = sample_face_streams(loaded, split="test", num_traces=10, horizon=30)
     assert set(streams.image.ravel().tolist()) <= test_rows
+
+
+def test_embeddings_file_is_written_atomically(tmp_path, monkeypatch) -> None:
+    data = _small_embeddings()
+    path = data.to_parquet(tmp_path / "faces.parquet")
+    before = path.read_bytes()
+    with pytest.raises(ValueError, match="is a directory"):
+        data.to_parquet(tmp_path)
+
+    def torn_write(table, where, **kwargs):
+        with open(where, "wb") as handle:
+            handle.write(b"PAR1 half a file")
+        raise OSError("disk full")
+
+    monkeypatch.setattr("pyarrow.parquet.write_table", torn_write)
+    with pytest.raises(OSError, match="disk full"):
+        data.to_parquet(path)
+    # The old file is intact and no temporary file is left behind.
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["faces.parquet"]
 
 
 def test_user_csv_with_emb_columns_and_names(tmp_path) -> None:

@@ -1,0 +1,46 @@
+"""The Faces scenario: the paper's synthetic face stream, as a package with one module per job.
+
+- :mod:`.config`: :class:`FaceDataConfig` (the calibrated data and robot parameters) and the
+  default split sizes;
+- :mod:`.seeding`: the independent random streams every draw comes from;
+- :mod:`.embeddings`: the synthetic identities (:func:`generate_face_embeddings`, with its
+  calibration), users' embeddings files (:func:`load_face_embeddings`) and writing them;
+- :mod:`.models`: the robot's SVM (:class:`RobotModel`) and the ``svm-all`` cloud (:class:`CloudSVM`);
+- :mod:`.streams`: which face each step shows (:func:`sample_face_streams`) and the trace banks
+  built from it (:func:`generate_face_traces`);
+- :mod:`.cache`: data and banks built once per process (:func:`build_face_data`,
+  :func:`build_face_banks`);
+- :mod:`.scenario`: :func:`make_faces`, its declared options and the registry entries
+  :data:`FACES_V0` and :data:`FACES_STAGED_V0`.
+"""
+
+from __future__ import annotations
+
+from .cache import build_face_banks, build_face_data
+from .config import DEFAULT_SPLIT_SIZES, FaceDataConfig
+from .embeddings import IMAGE_SPLITS, FaceEmbeddings, generate_face_embeddings, load_face_embeddings
+from .models import CLOUD_MODELS, CloudSVM, FaceModel, RobotModel
+from .scenario import FACES_OPTIONS, FACES_STAGED_V0, FACES_V0, make_faces
+from .streams import FaceStreams, generate_face_traces, sample_face_streams
+
+__all__ = [
+    "make_faces",
+    "FACES_V0",
+    "FACES_STAGED_V0",
+    "FACES_OPTIONS",
+    "DEFAULT_SPLIT_SIZES",
+    "FaceDataConfig",
+    "FaceEmbeddings",
+    "FaceStreams",
+    "FaceModel",
+    "RobotModel",
+    "CloudSVM",
+    "CLOUD_MODELS",
+    "IMAGE_SPLITS",
+    "generate_face_embeddings",
+    "load_face_embeddings",
+    "sample_face_streams",
+    "generate_face_traces",
+    "build_face_data",
+    "build_face_banks",
+]
