@@ -30,6 +30,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from ..registry import SPLITS
+
 from ..atomic import atomic_write
 
 __all__ = [
@@ -44,8 +46,6 @@ __all__ = [
 
 #: Key of the JSON blob offbench stores in a traces file's Parquet schema metadata.
 METADATA_KEY = b"offbench"
-#: The splits of every scenario: "train" for learning, "val" for tuning, "test" for evaluation.
-SPLITS = ("train", "val", "test")
 #: The one placeholder a traces path may hold; it is replaced by the split's name.
 SPLIT_PLACEHOLDER = "{split}"
 

@@ -175,18 +175,9 @@ class GridTooLargeError(ValueError):
 # ----------------------------------------------------------------------------- checking
 def _bank_digest(bank: Any) -> str:
     digest = getattr(bank, "digest", None)
-    if callable(digest):
-        return str(digest())
-    h = hashlib.sha256()
-    for name in ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features", "embedding", "trace_ids"):
-        value = getattr(bank, name, None)
-        if value is None:
-            continue
-        h.update(name.encode())
-        h.update(str(tuple(value.shape)).encode() + str(value.dtype).encode())
-        h.update(value.contiguous().numpy().tobytes())
-    h.update(_canonical([list(getattr(bank, "feature_names", ())), getattr(bank, "num_classes", None)]).encode())
-    return h.hexdigest()
+    if not callable(digest):
+        raise ValueError(f"the env's bank ({type(bank).__name__}) has no digest(): build it on offbench.envs.traces.TraceBank")
+    return str(digest())
 
 
 class _EnvInputs:

@@ -147,7 +147,7 @@ def test_traces_option_replays_one_file_per_split(tmp_path):
             assert replayed.digest() == offbench.make_env("Faces-v0", split=split, num_traces=3).bank.digest()
     with pytest.warns(UserWarning, match="replays the same traces as the test split"):
         offbench.make_env("Faces-v0", split="val", traces=str(tmp_path / "faces_test.parquet"))
-    with pytest.raises(TraceFileError, match="placeholder {spilt}"):
+    with pytest.raises(ValueError, match="placeholder {spilt}"):
         offbench.make_env("Faces-v0", traces=str(tmp_path / "faces_{spilt}.parquet"))
     with pytest.raises(TraceFileError, match="not found"):
         offbench.make_env("Faces-v0", split="train", traces=pattern)
