@@ -32,6 +32,7 @@ def masked_random(rng: np.random.Generator, mask: np.ndarray) -> np.ndarray:
 
 
 def column(env, name: str) -> int:
+    """Index of a named observation entry."""
     return env.unwrapped.observation_names.index(name)
 
 
@@ -116,7 +117,7 @@ def test_an_episode_follows_the_contract(env_id: str) -> None:
     env = gymnasium.make(gym_id(env_id), split=SPLIT)
     core = env.unwrapped.core
     alpha, horizon = core.reward_model.alpha, core.horizon
-    rng = np.random.default_rng(0)
+    env.action_space.seed(0)
     for episode in range(3):
         obs, info = env.reset(seed=episode)
         assert set(info) == {"action_mask"} and info["action_mask"].dtype == np.int8
