@@ -221,8 +221,9 @@ class OffloadVectorEnv(VectorEnv):
         if same_step_restart.any():
             info["final_obs"], info["_final_obs"] = self._final_obs(nxt, ended), ended.copy()
             final_info = batch_info(nxt, self._info_keys, ended)
-            final_info["action_mask"] = action_mask(nxt)
-            final_info["_action_mask"] = ended.copy()
+            final_mask = action_mask(nxt)
+            final_mask[~ended] = 0
+            final_info["action_mask"], final_info["_action_mask"] = final_mask, ended.copy()
             info["final_info"], info["_final_info"] = final_info, ended.copy()
         if restart.any() or same_step_restart.any():
             nxt = self._partial_reset(nxt, restart | same_step_restart)
