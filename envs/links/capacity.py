@@ -91,8 +91,10 @@ class ConstantCapacity(CapacityModel):
             "model": self.name,
             "params": {"mbps": self.mbps},
             "mean_mbps": self.mbps,
-            "formulas": ["c_s = mbps for every step s"],
-            "sources": [],
+            "formulas": ["c_s = mbps for every step s (a Markov capacity with one level and sigma 0)"],
+            "sources": [
+                "default 20 Mbit/s: within the 5-100 Mbit/s WiFi often attains (Chinchali et al., RSS 2019, sec. II-C)"
+            ],
         }
 
 
@@ -246,10 +248,17 @@ class TraceCapacity(CapacityModel):
         loops, phase = torch.div(ms, self.period_ms, rounding_mode="floor"), ms % self.period_ms
         return loops * self.opportunities + self._before[phase]
 
+    def offsets_ms(self, keys: torch.Tensor) -> torch.Tensor:
+        """Where each episode starts in the looped trace.
+
+        Returns:
+            ``[E]`` int64 whole milliseconds in ``[0, period)``.
+        """
+        u = keyed_uniform(keys, _STREAM_OFFSET, torch.zeros((), dtype=torch.int64))
+        return torch.floor(u * self.period_ms).to(torch.int64).clamp_(max=self.period_ms - 1)
+
     def rates_mbps(self, keys: torch.Tensor, steps: int, step_seconds: float) -> torch.Tensor:
-        offset = torch.floor(
-            keyed_uniform(keys, _STREAM_OFFSET, torch.zeros((), dtype=torch.int64)) * self.period_ms
-        ).to(torch.int64)
+        offset = self.offsets_ms(keys)
         edges_ms = torch.arange(steps + 1, dtype=torch.float64) * (step_seconds * 1000.0)
         # Step boundaries fall on whole milliseconds when step_seconds is a multiple of 1 ms; the
         # small tolerance keeps 0.1 * 3 * 1000 = 300.00000000000006 at 300.

@@ -13,9 +13,11 @@ one request in flight). A lost one never arrives; the robot learns nothing until
 ``timeout_steps`` after the send, and not before its upload has left the robot:
 ``free_at = max(t + timeout_steps, ceil(u / step_seconds), t + 1)``.
 
-Capacity is drawn for ``2 T`` steps, so answers up to ``T`` steps after the episode get their real
-arrival step; an upload still unfinished then is reported as arriving at ``2 T`` (after the
-episode, which is all that matters to the episode).
+Every arrival is the real step, also after the episode: capacity is drawn for ``2 T`` steps and,
+for the episodes with an upload still unfinished, for four times as many until it finishes (draws
+are keyed, so a longer horizon extends a shorter one). Only an upload unfinished after
+:data:`MAX_HORIZON_FACTOR` ``* T`` steps is reported at that step (for the episode, it never
+arrives).
 """
 
 from __future__ import annotations
@@ -30,11 +32,14 @@ from .capacity import CapacityModel
 from .loss import GilbertElliott
 from .sharing import CrossTraffic
 
-__all__ = ["CongestedLink", "ARRIVAL_TOLERANCE"]
+__all__ = ["CongestedLink", "ARRIVAL_TOLERANCE", "MAX_HORIZON_FACTOR"]
 
 #: Slack (in steps) when rounding a ready time up to a decision step, so that float error in
 #: ``0.1 * 3`` does not push an answer that is ready exactly at a decision to the next one.
 ARRIVAL_TOLERANCE = 1e-9
+
+#: Uploads are followed for at most this many times the episode's horizon.
+MAX_HORIZON_FACTOR = 512
 
 
 class CongestedLink(Link):
@@ -127,6 +132,23 @@ class CongestedLink(Link):
         # Nothing to send: the upload ends at once (searchsorted may point before t on flat steps).
         return torch.where(wire_bytes <= 0, t.to(torch.float64), torch.maximum(end, t.to(torch.float64)))
 
+    def _upload_ends(
+        self, keys: torch.Tensor, wire: torch.Tensor, share_mbps: torch.Tensor
+    ) -> tuple[torch.Tensor, int]:
+        """Upload end steps, following the unfinished ones over longer horizons."""
+        T = wire.shape[1]
+        end = self.upload_end_steps(share_mbps, wire)
+        horizon = share_mbps.shape[1]
+        limit = max(horizon, MAX_HORIZON_FACTOR * T)
+        pending = ~torch.isfinite(end).all(dim=1)
+        while bool(pending.any()) and horizon < limit:
+            horizon = min(4 * horizon, limit)
+            rows = pending.nonzero().squeeze(1)
+            longer = self.available_mbps(keys[rows], horizon)["share_mbps"]
+            end[rows] = self.upload_end_steps(longer, wire[rows])
+            pending = ~torch.isfinite(end).all(dim=1)
+        return end, horizon
+
     def plan(self, keys: torch.Tensor, payload_bytes: torch.Tensor) -> LinkPlan:
         """The plan of a batch of episodes (see the module docstring for the semantics).
 
@@ -149,16 +171,14 @@ class CongestedLink(Link):
         if not bool(torch.isfinite(payload).all()) or bool((payload < 0).any()):
             raise ValueError("payload_bytes must be finite and >= 0")
         E, T = payload.shape
-        horizon = 2 * T
-        rates = self.available_mbps(keys, horizon)
+        rates = self.available_mbps(keys, 2 * T)
         wire = payload * self.overhead
-        end = self.upload_end_steps(rates["share_mbps"], wire)
+        end, horizon = self._upload_ends(keys, wire, rates["share_mbps"])
         latency_steps = (self.compute_seconds + self.downlink_seconds) / self.step_seconds
         t = torch.arange(T, dtype=torch.int64).expand(E, T)
         finite = torch.isfinite(end)
         ready = torch.where(finite, end + latency_steps, float(horizon))
-        arrival = torch.ceil(ready - ARRIVAL_TOLERANCE).to(torch.int64).clamp(max=horizon)
-        arrival = torch.maximum(arrival, t)
+        arrival = torch.maximum(torch.ceil(ready - ARRIVAL_TOLERANCE).to(torch.int64), t)
         upload_done = torch.where(finite, torch.ceil(end - ARRIVAL_TOLERANCE), float(horizon)).to(torch.int64)
 
         extras = {name: value[:, :T] for name, value in rates.items()}

@@ -75,7 +75,8 @@ class CrossTraffic:
     Each source is active with stationary probability ``active``; an active spell lasts
     ``burst_steps`` steps on average, so per step ``P(on -> off) = 1 / burst_steps`` and
     ``P(off -> on) = active / ((1 - active) * burst_steps)`` (which must not exceed 1:
-    ``burst_steps >= active / (1 - active)``). Sources start from the stationary law.
+    ``burst_steps >= active / (1 - active)``); ``active = 1`` is always on, ``0`` never.
+    Sources start from the stationary law.
     ``burst_steps = 1 / (1 - active)`` makes the steps independent (each source streams with
     probability ``active`` at every step).
 
@@ -111,7 +112,8 @@ class CrossTraffic:
         self.active = float(active)
         self.burst_steps = float(burst_steps)
         self.demand_mbps = None if demand_mbps is None else float(demand_mbps)
-        self.p_off = 1.0 / self.burst_steps
+        # active = 1 means always streaming: the spell never ends, whatever burst_steps says.
+        self.p_off = 0.0 if self.active >= 1.0 else 1.0 / self.burst_steps
         self.p_on = 1.0 if self.active >= 1.0 else min(1.0, self.active / ((1.0 - self.active) * self.burst_steps))
 
     def active_sources(self, keys: torch.Tensor, steps: int) -> torch.Tensor:

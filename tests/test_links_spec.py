@@ -1,0 +1,129 @@
+"""Selecting a link by name: spec format, normalisation, one-line errors, describe()."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+
+import pytest
+
+from offbench.envs.links import LINK_NAMES, CongestedLink, LinkSpecError, make_link, network_option, normalise_link_spec
+from offbench.envs.links.mahimahi import write_mahimahi
+from offbench.envs.links.presets import PRESETS
+from offbench.envs.network import InstantLink
+from offbench.options import OptionError, validate_options
+
+
+@pytest.fixture()
+def trace_file(tmp_path):
+    return str(write_mahimahi(tmp_path / "up.mahi", [1, 2, 5, 9, 12, 20]))
+
+
+@pytest.mark.parametrize("name", [n for n in LINK_NAMES if n != "trace"])
+def test_every_name_builds_and_normalises_once(name):
+    link = make_link(name, step_seconds=0.1)
+    assert link.name == name
+    spec = normalise_link_spec(name)
+    assert normalise_link_spec(spec) == spec
+    assert json.loads(json.dumps(spec)) == spec
+    if name == "instant":
+        assert isinstance(link, InstantLink)
+        return
+    assert isinstance(link, CongestedLink) and link.spec == spec
+    described = link.describe()
+    json.dumps(described)
+    assert described["formulas"] and described["sources"]
+    assert described["capacity"]["formulas"] and described["capacity"]["sources"]
+    for part in ("loss", "sharing"):
+        if described[part] is not None:
+            assert described[part]["formulas"] and described[part]["sources"]
+
+
+def test_table_specs_as_a_user_writes_them(trace_file):
+    options = tomllib.loads(
+        'network = {name="markov", levels=[2,5,10], stay=0.95, '
+        'loss={name="gilbert-elliott", p=0.01, r=0.4, loss_bad=0.7}}'
+    )
+    link = make_link(options["network"], step_seconds=0.05)
+    assert link.capacity.levels == (2.0, 5.0, 10.0) and link.capacity.stay == 0.95 and link.capacity.sigma == 0.15
+    assert link.loss.p == 0.01 and link.loss.loss_bad == 0.7 and link.loss.loss_good == 0.0
+    assert link.step_seconds == 0.05 and link.overhead == 1.23
+    shared = make_link({"name": "shared", "robots": 3, "uplink": {"name": "trace", "path": trace_file}, "loss": "gilbert-elliott"})
+    assert shared.sharing.robots == 3 and shared.capacity.name == "trace" and shared.loss.r == 0.4
+    assert make_link({"name": "trace", "path": trace_file}).capacity.period_ms == 20
+    assert make_link({"name": "constant", "loss": "none"}).loss is None
+
+
+def test_presets_take_overrides():
+    wifi = make_link({"name": "wifi", "compute_seconds": 0.05})
+    assert wifi.compute_seconds == 0.05 and wifi.capacity.levels == tuple(PRESETS["wifi"]["levels"])
+    spec = normalise_link_spec({"name": "cellular", "robots": 8})
+    assert spec["model"] == "shared" and spec["robots"] == 8 and spec["loss"]["p"] == PRESETS["cellular"]["loss"]["p"]
+    assert normalise_link_spec(spec) == spec
+    with pytest.raises(LinkSpecError, match="preset 'wifi' is a 'markov' link"):
+        normalise_link_spec({"name": "wifi", "model": "constant"})
+
+
+BAD_SPECS = [
+    ("markv", "unknown network 'markv'; did you mean markov"),
+    (5, "must be a name or a table"),
+    ({"levels": [1, 2]}, "needs a 'name'"),
+    ({"name": 3}, "name must be a string"),
+    ({"name": "instant", "mbps": 3}, "'instant' has no parameters"),
+    ({"name": "markov", "stey": 0.9}, "no option 'stey'; did you mean stay"),
+    ({"name": "markov", "stay": 2}, "option 'stay' must be a finite number in [0, 1]"),
+    ({"name": "markov", "levels": "fast"}, "option 'levels' must be a list"),
+    ({"name": "markov", "levels": []}, "option 'levels' must not be empty"),
+    ({"name": "markov", "levels": [5, -1]}, "option 'levels' must be a list of values, each a finite number > 0"),
+    ({"name": "markov", "jump": "teleport"}, "option 'jump' must be one of uniform, neighbour"),
+    ({"name": "constant", "mbps": 0}, "option 'mbps' must be a finite number > 0"),
+    ({"name": "constant", "overhead": 0.5}, "option 'overhead' must be a finite number >= 1"),
+    ({"name": "constant", "timeout_steps": 0}, "option 'timeout_steps' must be an integer >= 1"),
+    ({"name": "constant", "timeout_steps": 2.5}, "option 'timeout_steps' must be an integer"),
+    ({"name": "constant", "compute_seconds": -1.0}, "option 'compute_seconds'"),
+    ({"name": "constant", "loss": "erasure"}, "unknown loss model 'erasure'"),
+    ({"name": "constant", "loss": {"name": "gilbert-elliott", "r": 0}}, "loss 'gilbert-elliott': option 'r' must be a finite number in (0, 1]"),
+    ({"name": "constant", "loss": {"name": "gilbert-elliott", "q": 0.1}}, "loss 'gilbert-elliott' has no option 'q'"),
+    ({"name": "trace"}, "needs 'path'"),
+    ({"name": "trace", "path": "/nonexistent/up.mahi"}, "does not exist"),
+    ({"name": "shared", "uplink": "shared"}, "unknown shared uplink capacity model 'shared'"),
+    ({"name": "shared", "uplink": {"name": "markov", "stay": -1}}, "shared uplink 'markov': option 'stay'"),
+    ({"name": "shared", "robots": 0}, "option 'robots' must be an integer >= 1"),
+    ({"name": "shared", "active": 0.9, "burst_steps": 2}, "burst_steps 2 is too short for active 0.9"),
+    ({"name": "shared", "mbps": 10}, "network 'shared' has no option 'mbps'"),
+]
+
+
+@pytest.mark.parametrize("spec, message", BAD_SPECS)
+def test_bad_specs_give_one_line_errors(spec, message):
+    with pytest.raises(LinkSpecError) as info:
+        make_link(spec)
+    text = str(info.value)
+    assert message in text
+    assert "\n" not in text
+    assert isinstance(info.value, ValueError)
+
+
+def test_bad_trace_file_is_refused_with_its_line(tmp_path):
+    path = tmp_path / "bad.mahi"
+    path.write_text("1\n2\nx\n")
+    with pytest.raises(LinkSpecError, match="line 3"):
+        normalise_link_spec({"name": "trace", "path": str(path)})
+
+
+def test_network_option_validates_and_normalises_a_scenario_option():
+    schema = {"network": network_option(default="wifi")}
+    out = validate_options(schema, {"network": {"name": "markov", "levels": [2, 5]}}, "Lidar-v0")
+    assert out["network"]["levels"] == [2.0, 5.0] and out["network"]["stay"] == 0.95
+    with pytest.raises(OptionError) as info:
+        validate_options(schema, {"network": {"name": "markov", "stay": 3}}, "Lidar-v0")
+    text = str(info.value)
+    assert text.startswith("Lidar-v0: option 'network': network 'markov': option 'stay'") and "\n" not in text
+    assert schema["network"].default == "wifi"
+
+
+def test_step_seconds_is_checked():
+    with pytest.raises(LinkSpecError, match="step_seconds"):
+        make_link("markov", step_seconds=0)
+    link = make_link("markov")
+    assert make_link(link) is link
