@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from offbench.envs.links import make_link, stream_figures, stream_figures_from_plan, stream_sends
+from offbench.envs.links import make_link, mathis_throughput_mbps, stream_figures, stream_figures_from_plan, stream_sends
 from offbench.envs.network import LOST, InstantLink
 
 
@@ -68,3 +68,10 @@ def test_cellular_preset_is_congested_and_lossy():
     figures = stream_figures(link, torch.arange(200, dtype=torch.int64), torch.full((600,), 426_000.0)).summary()
     assert figures["hz"] < 1.0 and figures["wire_mbps"] < 4.0
     assert figures["lost_share"] == pytest.approx(link.loss.mean_loss, abs=0.01)
+
+
+def test_mathis_bound():
+    # 1460-byte segments, 100 ms RTT, 1% loss: 1460 * 8 / 0.1 * 1.22 / 0.1 = 1.425 Mbit/s.
+    assert mathis_throughput_mbps(1460, 0.1, 0.01) == pytest.approx(1.42496)
+    with pytest.raises(ValueError, match="loss_rate"):
+        mathis_throughput_mbps(1460, 0.1, 0.0)

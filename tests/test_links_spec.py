@@ -127,3 +127,16 @@ def test_step_seconds_is_checked():
         make_link("markov", step_seconds=0)
     link = make_link("markov")
     assert make_link(link) is link
+
+
+def test_docs_name_every_link_and_parameter():
+    from pathlib import Path
+
+    from offbench.envs.links.spec import CAPACITY_OPTIONS, LOSS_OPTIONS, REQUEST_OPTIONS, SHARED_OPTIONS
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "network.md").read_text(encoding="utf-8")
+    names = set(LINK_NAMES) | set(LOSS_OPTIONS) | set(REQUEST_OPTIONS) | set(SHARED_OPTIONS)
+    for schema in (*CAPACITY_OPTIONS.values(), *LOSS_OPTIONS.values()):
+        names |= set(schema)
+    missing = sorted(name for name in names if f"`{name}`" not in text)
+    assert not missing, f"docs/network.md does not mention {missing}"

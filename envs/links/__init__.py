@@ -1,12 +1,63 @@
-"""Congested links: capacity processes, loss overlays, sharing, Mahimahi traces."""
+"""Congested links: capacity processes, loss overlays, sharing and Mahimahi traces.
+
+Every model implements :class:`offbench.envs.network.Link`: ``plan(keys, payload_bytes)`` turns
+per-episode keys into a hindsight :class:`~offbench.envs.network.LinkPlan` (when the answer to a
+request sent at each step arrives, or that it is lost, and when the link is free again), batched
+over episodes, in pure torch, seeded only by the keys. Select one by name::
+
+    from offbench.envs.links import make_link, stream_figures
+    link = make_link({"name": "markov", "levels": [2, 5, 10], "stay": 0.95}, step_seconds=0.1)
+    plan = link.plan(keys, payload_bytes)             # keys [E] int64, payload_bytes [E, T]
+    stream_figures(link, keys, payload_bytes).summary()   # what "send whenever free" receives
+
+Modules: :mod:`.keyed` (counter-based keyed random numbers), :mod:`.capacity` (constant, Markov,
+trace), :mod:`.loss` (Gilbert-Elliott), :mod:`.sharing` (max-min share against cross-traffic),
+:mod:`.link` (the request timing), :mod:`.spec` (names and parameters), :mod:`.presets` (wifi,
+cellular), :mod:`.mahimahi` (trace files), :mod:`.calibration` (stream figures).
+"""
 
 from __future__ import annotations
 
-from .calibration import StreamFigures, stream_figures, stream_figures_from_plan, stream_sends
+from .calibration import (
+    StreamFigures,
+    mathis_throughput_mbps,
+    stream_figures,
+    stream_figures_from_plan,
+    stream_sends,
+)
 from .capacity import CapacityModel, ConstantCapacity, MarkovCapacity, TraceCapacity
 from .link import CongestedLink
 from .loss import GilbertElliott
-from .mahimahi import read_mahimahi, write_example_traces, write_mahimahi
-from .presets import PRESETS
+from .mahimahi import TraceFormatError, read_mahimahi, write_example_traces, write_mahimahi
+from .presets import CELLULAR, PRESETS, WIFI
 from .sharing import CrossTraffic, max_min_level, max_min_shares
 from .spec import LINK_NAMES, LinkSpecError, make_link, network_option, normalise_link_spec
+
+__all__ = [
+    "make_link",
+    "normalise_link_spec",
+    "network_option",
+    "LinkSpecError",
+    "LINK_NAMES",
+    "PRESETS",
+    "WIFI",
+    "CELLULAR",
+    "CongestedLink",
+    "CapacityModel",
+    "ConstantCapacity",
+    "MarkovCapacity",
+    "TraceCapacity",
+    "GilbertElliott",
+    "CrossTraffic",
+    "max_min_level",
+    "max_min_shares",
+    "StreamFigures",
+    "stream_figures",
+    "stream_figures_from_plan",
+    "stream_sends",
+    "mathis_throughput_mbps",
+    "read_mahimahi",
+    "write_mahimahi",
+    "write_example_traces",
+    "TraceFormatError",
+]

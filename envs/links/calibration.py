@@ -19,7 +19,7 @@ import torch
 
 from ..network import LOST, Link, LinkPlan
 
-__all__ = ["StreamFigures", "stream_sends", "stream_figures", "stream_figures_from_plan"]
+__all__ = ["StreamFigures", "stream_sends", "stream_figures", "stream_figures_from_plan", "mathis_throughput_mbps"]
 
 
 @dataclass(frozen=True)
@@ -124,3 +124,25 @@ def stream_figures(link: Link, keys: torch.Tensor, payload_bytes: torch.Tensor) 
     plan = link.plan(keys, payload.contiguous())
     return stream_figures_from_plan(plan, payload, link.step_seconds, float(getattr(link, "overhead", 1.0)))
 
+
+
+def mathis_throughput_mbps(mss_bytes: float, rtt_seconds: float, loss_rate: float) -> float:
+    """The Mathis et al. (1997) bound on one TCP flow's throughput: ``(MSS / RTT) * 1.22 / sqrt(p)``.
+
+    A sanity check of a link model's levels against its losses: a capacity far above this bound
+    could not be filled by one TCP flow with that packet loss rate.
+
+    Args:
+        mss_bytes: maximum segment size, bytes (1460 on Ethernet-sized paths).
+        rtt_seconds: round-trip time, > 0.
+        loss_rate: packet loss probability, in (0, 1].
+
+    Returns:
+        Mbit/s.
+
+    Raises:
+        ValueError: if an argument is out of range.
+    """
+    if not (mss_bytes > 0 and rtt_seconds > 0 and 0 < loss_rate <= 1):
+        raise ValueError("mathis_throughput_mbps needs mss_bytes > 0, rtt_seconds > 0 and loss_rate in (0, 1]")
+    return mss_bytes * 8 / rtt_seconds * 1.22 / loss_rate**0.5 / 1e6

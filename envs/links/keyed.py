@@ -55,14 +55,21 @@ def splitmix64(z: torch.Tensor) -> torch.Tensor:
     """SplitMix64's finaliser of int64 values (bit-for-bit the unsigned 64-bit algorithm).
 
     Args:
-        z: int64 tensor (any shape).
+        z: int64 tensor (any shape); it is not modified.
 
     Returns:
         The mixed values, int64, same shape.
     """
-    z = (z ^ _shift_right(z, 30)) * _MIX1
-    z = (z ^ _shift_right(z, 27)) * _MIX2
-    return z ^ _shift_right(z, 31)
+    return _mix_(z ^ _shift_right(z, 30))
+
+
+def _mix_(z: torch.Tensor) -> torch.Tensor:
+    # The rest of the finaliser, in place on a fresh tensor: a link's plan hashes every step of
+    # every episode, and fewer temporaries make that about 2.5x faster.
+    z.mul_(_MIX1)
+    z.bitwise_xor_((z >> 27).bitwise_and_((1 << 37) - 1))
+    z.mul_(_MIX2)
+    return z.bitwise_xor_((z >> 31).bitwise_and_((1 << 33) - 1))
 
 
 def splitmix64_reference(value: int) -> int:
@@ -99,7 +106,8 @@ def keyed_bits(keys: torch.Tensor, stream: int, index: torch.Tensor) -> torch.Te
     index = torch.as_tensor(index, dtype=torch.int64)
     seed = splitmix64(splitmix64(keys) ^ _signed(stream))
     seed = seed.reshape(seed.shape + (1,) * index.ndim)
-    return splitmix64(seed + (index + 1) * GOLDEN_GAMMA)
+    z = seed + (index + 1) * GOLDEN_GAMMA
+    return _mix_(z.bitwise_xor_((z >> 30).bitwise_and_((1 << 34) - 1)))
 
 
 def keyed_uniform(keys: torch.Tensor, stream: int, index: torch.Tensor) -> torch.Tensor:
@@ -108,8 +116,9 @@ def keyed_uniform(keys: torch.Tensor, stream: int, index: torch.Tensor) -> torch
     Returns:
         ``[E, *index.shape]`` float64.
     """
-    bits = _shift_right(keyed_bits(keys, stream, index), 11)
-    return bits.to(torch.float64) * _UNIT
+    bits = keyed_bits(keys, stream, index)
+    bits = (bits >> 11).bitwise_and_((1 << 53) - 1)
+    return bits.to(torch.float64).mul_(_UNIT)
 
 
 def keyed_normal(keys: torch.Tensor, stream: int, index: torch.Tensor) -> torch.Tensor:

@@ -184,7 +184,7 @@ class CrossTraffic:
                 "equal greedy demands: s = C / (1 + K), K active other robots ~ Binomial(robots - 1, active)",
             ],
             "sources": [
-                "max-min fairness (Bertsekas and Gallager, Data Networks, sec. 6.5.2)",
+                "max-min fairness (Bertsekas and Gallager, Data Networks, ch. 6, flow control)",
                 "other robots as exogenous cross-traffic keep the episode a single-agent MDP with an exact oracle",
             ],
         }

@@ -191,8 +191,9 @@ def normalise_link_spec(spec: Any) -> dict[str, Any]:
         if params:
             raise LinkSpecError(f"network 'instant' has no parameters, got {', '.join(sorted(map(str, params)))}")
         return {"name": "instant"}
+    # The loss table is checked on its own; the schema keeps it so that messages list it.
     loss = _normalise_loss(params.pop("loss", None))
-    request = {k: v for k, v in REQUEST_OPTIONS.items() if k != "loss"}
+    request = REQUEST_OPTIONS
     where = f"network {name!r}"
     if name == "shared":
         values = _checked({**request, **SHARED_OPTIONS}, params, where)
@@ -205,6 +206,7 @@ def normalise_link_spec(spec: Any) -> dict[str, Any]:
         values = _checked({**request, **CAPACITY_OPTIONS[name]}, params, where)
         if name == "trace":
             _check_trace_file(values, where)
+    values.pop("loss")
     return {"name": name, **values, "loss": loss}
 
 
