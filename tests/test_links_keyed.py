@@ -33,7 +33,6 @@ def test_splitmix64_known_value():
 
 def test_stream_ids_are_fixed_numbers():
     # Changing a stream id changes every link's numbers (and so every benchmark episode).
-    assert stream_id("capacity.markov.stay") == stream_id("capacity.markov.stay")
     assert stream_id("a") != stream_id("b")
     assert stream_id("loss.gilbert-elliott.state") == 2921575032945588146
 

@@ -104,8 +104,10 @@ def test_markov_without_noise_stays_on_its_levels_and_constant_is_constant():
     model = MarkovCapacity(levels=(3.0, 7.0), stay=0.5, sigma=0.0)
     rates = model.rates_mbps(KEYS[:50], 100, 0.1)
     assert set(rates.unique().tolist()) == {3.0, 7.0}
-    assert torch.equal(ConstantCapacity(12.5).rates_mbps(KEYS[:3], 9, 0.1), torch.full((3, 9), 12.5, dtype=torch.float64))
-    assert torch.equal(MarkovCapacity(levels=(6.0,), sigma=0.0).rates_mbps(KEYS[:3], 9, 0.1), torch.full((3, 9), 6.0, dtype=torch.float64))
+    constant = ConstantCapacity(12.5).rates_mbps(KEYS[:3], 9, 0.1)
+    assert torch.equal(constant, torch.full((3, 9), 12.5, dtype=torch.float64))
+    one_level = MarkovCapacity(levels=(6.0,), sigma=0.0).rates_mbps(KEYS[:3], 9, 0.1)
+    assert torch.equal(one_level, torch.full((3, 9), 6.0, dtype=torch.float64))
 
 
 def _water_level_by_bisection(capacity: float, demands: list[float]) -> float:
@@ -155,7 +157,8 @@ def test_shared_link_share_is_max_min():
     assert torch.allclose(never.available_mbps(keys, steps)["share_mbps"], torch.tensor(12.0, dtype=torch.float64))
     # Independent steps (burst 1 / (1 - q)): the mean share is E[C / (1 + K)], K ~ Binomial(N - 1, q).
     q = 0.3
-    iid = make_link({"name": "shared", "robots": 5, "active": q, "burst_steps": 1 / (1 - q), "uplink": {"name": "constant", "mbps": 12.0}})
+    uplink = {"name": "constant", "mbps": 12.0}
+    iid = make_link({"name": "shared", "robots": 5, "active": q, "burst_steps": 1 / (1 - q), "uplink": uplink})
     rates = iid.available_mbps(keys, steps)
     expected = iid.sharing.mean_share_greedy(12.0)
     assert float(rates["share_mbps"].mean()) == pytest.approx(expected, rel=0.01)

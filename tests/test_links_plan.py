@@ -194,3 +194,8 @@ def test_same_plan_in_any_process():
         here.update(plan.arrival.numpy().tobytes())
         here.update(plan.free_at.numpy().tobytes())
     assert run.stdout.strip() == here.hexdigest()
+
+
+def test_an_empty_episode_has_an_empty_plan():
+    plan = make_link("cellular").plan(torch.arange(3), torch.zeros(3, 0, dtype=torch.float64))
+    assert plan.arrival.shape == plan.free_at.shape == (3, 0)

@@ -48,7 +48,8 @@ def test_table_specs_as_a_user_writes_them(trace_file):
     assert link.capacity.levels == (2.0, 5.0, 10.0) and link.capacity.stay == 0.95 and link.capacity.sigma == 0.15
     assert link.loss.p == 0.01 and link.loss.loss_bad == 0.7 and link.loss.loss_good == 0.0
     assert link.step_seconds == 0.05 and link.overhead == 1.23
-    shared = make_link({"name": "shared", "robots": 3, "uplink": {"name": "trace", "path": trace_file}, "loss": "gilbert-elliott"})
+    uplink = {"name": "trace", "path": trace_file}
+    shared = make_link({"name": "shared", "robots": 3, "uplink": uplink, "loss": "gilbert-elliott"})
     assert shared.sharing.robots == 3 and shared.capacity.name == "trace" and shared.loss.r == 0.4
     assert make_link({"name": "trace", "path": trace_file}).capacity.period_ms == 20
     assert make_link({"name": "constant", "loss": "none"}).loss is None
@@ -82,7 +83,10 @@ BAD_SPECS = [
     ({"name": "constant", "timeout_steps": 2.5}, "option 'timeout_steps' must be an integer"),
     ({"name": "constant", "compute_seconds": -1.0}, "option 'compute_seconds'"),
     ({"name": "constant", "loss": "erasure"}, "unknown loss model 'erasure'"),
-    ({"name": "constant", "loss": {"name": "gilbert-elliott", "r": 0}}, "loss 'gilbert-elliott': option 'r' must be a finite number in (0, 1]"),
+    (
+        {"name": "constant", "loss": {"name": "gilbert-elliott", "r": 0}},
+        "loss 'gilbert-elliott': option 'r' must be a finite number in (0, 1]",
+    ),
     ({"name": "constant", "loss": {"name": "gilbert-elliott", "q": 0.1}}, "loss 'gilbert-elliott' has no option 'q'"),
     ({"name": "trace"}, "needs 'path'"),
     ({"name": "trace", "path": "/nonexistent/up.mahi"}, "does not exist"),

@@ -203,7 +203,8 @@ class MarkovCapacity(CapacityModel):
             "stationary_law": self.stationary_law(),
             "mean_dwell_steps": math.inf if self.stay == 1.0 else 1.0 / (1.0 - self.stay),
             "formulas": [
-                "P(L_{s+1} = L_s) = stay; otherwise a jump (uniform: to any other level; neighbour: to an adjacent one)",
+                "P(L_{s+1} = L_s) = stay; otherwise a jump "
+                "(uniform: to any other level; neighbour: to an adjacent one)",
                 "c_s = L_s * exp(sigma * z_s - sigma^2 / 2), z_s ~ N(0, 1) iid, so E[c_s | L_s] = L_s",
                 "mean dwell in a level = 1 / (1 - stay) steps",
             ],

@@ -167,10 +167,15 @@ class CongestedLink(Link):
         keys = torch.as_tensor(keys, dtype=torch.int64)
         payload = torch.as_tensor(payload_bytes, dtype=torch.float64)
         if keys.ndim != 1 or payload.ndim != 2 or payload.shape[0] != keys.shape[0]:
-            raise ValueError(f"plan needs keys [E] and payload_bytes [E, T], got {tuple(keys.shape)} and {tuple(payload.shape)}")
+            raise ValueError(
+                f"plan needs keys [E] and payload_bytes [E, T], got {tuple(keys.shape)} and {tuple(payload.shape)}"
+            )
         if not bool(torch.isfinite(payload).all()) or bool((payload < 0).any()):
             raise ValueError("payload_bytes must be finite and >= 0")
         E, T = payload.shape
+        if T == 0:
+            empty = torch.zeros(E, 0, dtype=torch.int64)
+            return LinkPlan(arrival=empty, free_at=empty.clone())
         rates = self.available_mbps(keys, 2 * T)
         wire = payload * self.overhead
         end, horizon = self._upload_ends(keys, wire, rates["share_mbps"])

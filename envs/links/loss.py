@@ -47,7 +47,8 @@ class GilbertElliott:
     name = "gilbert-elliott"
 
     def __init__(self, p: float = 0.01, r: float = 0.4, loss_good: float = 0.0, loss_bad: float = 1.0) -> None:
-        for label, value, low_open in (("p", p, False), ("r", r, True), ("loss_good", loss_good, False), ("loss_bad", loss_bad, False)):
+        checks = (("p", p, False), ("r", r, True), ("loss_good", loss_good, False), ("loss_bad", loss_bad, False))
+        for label, value, low_open in checks:
             if not (math.isfinite(value) and 0.0 <= value <= 1.0) or (low_open and value == 0.0):
                 interval = "(0, 1]" if low_open else "[0, 1]"
                 raise ValueError(f"gilbert-elliott {label} must lie in {interval}, got {value!r}")

@@ -91,9 +91,12 @@ SHARED_OPTIONS: dict[str, Option] = {
     "active": Option("float", default=0.5, low=0.0, high=1.0, doc="share of steps another robot streams"),
     "burst_steps": Option("float", default=10.0, low=1.0, doc="mean length of another robot's streaming spell, steps"),
     "demand_mbps": Option(
-        "float", default=None, nullable=True, low=0.0, low_open=True, doc="what a streaming robot asks for (none: greedy)"
+        "float", default=None, nullable=True, low=0.0, low_open=True,
+        doc="what a streaming robot asks for (none: greedy)",
     ),
-    "uplink": Option("any", default={"name": "constant", "mbps": 10.0}, doc="capacity of the whole uplink: a capacity spec"),
+    "uplink": Option(
+        "any", default={"name": "constant", "mbps": 10.0}, doc="capacity of the whole uplink: a capacity spec"
+    ),
 }
 
 #: Parameters of each loss overlay.
@@ -248,7 +251,8 @@ def make_link(spec: Any = "instant", step_seconds: float = 0.1) -> Link:
     else:
         capacity = _build_capacity({**values, "name": model})
         sharing = None
-    loss = None if values["loss"] is None else GilbertElliott(**{k: v for k, v in values["loss"].items() if k != "name"})
+    loss_spec = values["loss"]
+    loss = None if loss_spec is None else GilbertElliott(**{k: v for k, v in loss_spec.items() if k != "name"})
     return CongestedLink(
         capacity,
         loss=loss,
