@@ -8,7 +8,8 @@
    wire rate, delay, losses; against the paper's WiFi measurement (16.4 Mbit/s, 3.92 Hz).
 2. Gilbert-Elliott: empirical bad share and loss rate against the formulas.
 3. Plan speed: milliseconds per ``plan`` of the evaluation protocol's size (2,000 episodes, T = 80)
-   and of a training batch (4,096 episodes), against the instant link in the same run.
+   and of a training batch (4,096 episodes), against the instant link and a plain tensor
+   operation of the same size measured in the same run.
 """
 
 from __future__ import annotations
@@ -80,8 +81,11 @@ def bench_speed(repeats: int) -> None:
     for episodes in (2000, 4096):
         keys = torch.arange(episodes, dtype=torch.int64)
         payload = torch.full((episodes, 80), SCAN_BYTES, dtype=torch.float64)
-        reference = _best_ms(lambda: InstantLink(0.1).plan(keys, payload), repeats)
-        print(f"plan of {episodes} episodes x 80 steps: instant {reference:.2f} ms", end="")
+        instant = _best_ms(lambda: InstantLink(0.1).plan(keys, payload), repeats)
+        # A reference of pure tensor work of the same size, to compare runs on a loaded machine.
+        reference = _best_ms(lambda: torch.rand(episodes, 160, dtype=torch.float64).exp(), repeats)
+        print(f"plan of {episodes} episodes x 80 steps: (torch.rand + exp of [{episodes}, 160]: {reference:.2f} ms), "
+              f"instant {instant:.2f} ms", end="")
         for spec in ("constant", "markov", "wifi", "cellular"):
             link = make_link(spec)
             print(f", {spec} {_best_ms(lambda: link.plan(keys, payload), repeats):.1f} ms", end="")

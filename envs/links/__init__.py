@@ -10,7 +10,8 @@ over episodes, in pure torch, seeded only by the keys. Select one by name::
     plan = link.plan(keys, payload_bytes)             # keys [E] int64, payload_bytes [E, T]
     stream_figures(link, keys, payload_bytes).summary()   # what "send whenever free" receives
 
-Modules: :mod:`.keyed` (counter-based keyed random numbers), :mod:`.capacity` (constant, Markov,
+Modules: :mod:`.keyed` (counter-based keyed random numbers), :mod:`.chains` (two-state chains
+without a loop over steps), :mod:`.capacity` (constant, Markov,
 trace), :mod:`.loss` (Gilbert-Elliott), :mod:`.sharing` (max-min share against cross-traffic),
 :mod:`.link` (the request timing), :mod:`.spec` (names and parameters), :mod:`.presets` (wifi,
 cellular), :mod:`.mahimahi` (trace files), :mod:`.calibration` (stream figures).

@@ -23,6 +23,7 @@ from typing import Any
 
 import torch
 
+from .chains import two_state_chain
 from .keyed import keyed_uniform, stream_id
 
 __all__ = ["GilbertElliott"]
@@ -78,16 +79,10 @@ class GilbertElliott:
             ``[E, S]`` bool, True where the channel is bad.
         """
         u = keyed_uniform(keys, _STREAM_STATE, torch.arange(steps, dtype=torch.int64))
-        out = torch.empty(u.shape, dtype=torch.bool)
         if steps == 0:
-            return out
-        bad = u[:, 0] < self.stationary_bad
-        out[:, 0] = bad
-        for s in range(1, steps):
-            # From G the chain turns bad with probability p; from B it stays bad with 1 - r.
-            bad = torch.where(bad, u[:, s] >= self.r, u[:, s] < self.p)
-            out[:, s] = bad
-        return out
+            return torch.zeros(u.shape, dtype=torch.bool)
+        # The first uniform draws the stationary start; the others drive G -> B (p), B -> G (r).
+        return two_state_chain(u[:, 0] < self.stationary_bad, u, self.p, self.r)
 
     def lost(self, keys: torch.Tensor, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Whether a message sent at each step is lost.

@@ -20,6 +20,7 @@ from typing import Any
 
 import torch
 
+from .chains import two_state_chain
 from .keyed import keyed_uniform, stream_id
 
 __all__ = ["max_min_level", "max_min_shares", "CrossTraffic"]
@@ -123,17 +124,14 @@ class CrossTraffic:
             ``[E, S, robots - 1]`` bool.
         """
         others = self.robots - 1
-        index = torch.arange(steps * others, dtype=torch.int64).reshape(steps, others)
-        u = keyed_uniform(keys, _STREAM_STEP, index)
-        out = torch.empty(u.shape, dtype=torch.bool)
+        # Source i's uniform at step s is number s * others + i of the stream: independent of the
+        # horizon, so a longer episode extends a shorter one.
+        index = torch.arange(steps, dtype=torch.int64)[None, :] * others + torch.arange(others, dtype=torch.int64)[:, None]
+        u = keyed_uniform(keys, _STREAM_STEP, index)  # [E, others, S]
         if steps == 0 or others == 0:
-            return out
-        on = keyed_uniform(keys, _STREAM_START, torch.arange(others, dtype=torch.int64)) < self.active
-        out[:, 0] = on
-        for s in range(1, steps):
-            on = torch.where(on, u[:, s] >= self.p_off, u[:, s] < self.p_on)
-            out[:, s] = on
-        return out
+            return torch.zeros(len(keys), steps, others, dtype=torch.bool)
+        start = keyed_uniform(keys, _STREAM_START, torch.arange(others, dtype=torch.int64)) < self.active
+        return two_state_chain(start, u, self.p_on, self.p_off).transpose(1, 2)
 
     def robot_rates(self, keys: torch.Tensor, uplink_mbps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The episode robot's max-min share of the uplink at each step while it uploads.
