@@ -50,6 +50,8 @@ class Plan:
     workers: int = 1
     grid: Grid | None = None
     requested: list[str] = field(default_factory=list)
+    executor: str = "local"
+    address: str | None = None
 
 
 @dataclass
@@ -167,14 +169,46 @@ def plan(
     *,
     yes: bool = False,
     references: bool = True,
+    executor: str = "local",
+    address: str | None = None,
     **overrides: Any,
 ) -> Plan:
     """Check a grid before running it (see :func:`run` for the arguments).
 
     Raises:
         GridError, OptionError, UnknownIdError, BrokenEntryError, GridTooLargeError, ValueError:
-            for bad input, before any work starts (one line each).
+            for bad input, before any work starts (one line each); ``RayUnavailableError`` for
+            ``executor="ray"`` without Ray installed.
     """
+    _check_executor(executor, address)
+    made = _plan(grid, yes=yes, references=references, **overrides)
+    made.executor, made.address = executor, address
+    return made
+
+
+def _check_executor(executor: str, address: str | None) -> None:
+    from .pipeline import EXECUTORS
+
+    if executor not in EXECUTORS:
+        raise GridError(f"unknown executor {executor!r}; choose one of {', '.join(EXECUTORS)}")
+    if address is not None:
+        if executor != "ray":
+            raise GridError("--address is for --executor ray")
+        if not str(address).strip():
+            raise GridError("--address is empty")
+    if executor == "ray":
+        from .ray_executor import require_ray
+
+        require_ray()
+
+
+def _plan(
+    grid: str | Path | Grid | Iterable[Cell] | None,
+    *,
+    yes: bool,
+    references: bool,
+    **overrides: Any,
+) -> Plan:
     if grid is not None and not isinstance(grid, (str, Path, Grid)):
         cells = list(grid)
         if not all(isinstance(c, Cell) for c in cells):
@@ -232,7 +266,10 @@ def execute(
     on_done: Callable[[CellOutcome], None] | None = None,
 ) -> RunResult:
     """Run a checked plan and collect its episodes."""
-    outcomes = run_grid(plan.cells, plan.out, workers=plan.workers, resume=resume, on_done=on_done, progress=progress)
+    outcomes = run_grid(
+        plan.cells, plan.out, workers=plan.workers, resume=resume, on_done=on_done, progress=progress,
+        executor=plan.executor, address=plan.address,
+    )
     frames = []
     for outcome in outcomes:
         path = outcome.run_dir / EPISODES_FILE
@@ -253,6 +290,8 @@ def run(
     progress: bool = False,
     on_done: Callable[[CellOutcome], None] | None = None,
     references: bool = True,
+    executor: str = "local",
+    address: str | None = None,
     **overrides: Any,
 ) -> RunResult:
     """Run a grid, exactly as ``offbench run`` does.
@@ -268,6 +307,9 @@ def run(
         on_done: called with each cell's outcome as it completes.
         references: add all-robot and the oracle for every env (needed for the normalised
             score), once at the first seed, unless the grid has them.
+        executor: ``"local"`` (this process, or ``workers`` local processes) or ``"ray"`` (each
+            cell a Ray task; needs the ``ray`` extra).
+        address: with ``"ray"``, an existing cluster (``"auto"``); None starts a local Ray.
         **overrides: the CLI's flags as keywords: ``envs``, ``algos``, ``seeds``, ``out``,
             ``workers``, ``num_traces``, ``budget_fracs``, ``trials``, ``frames``,
             ``time_limit``, ``quick``, ``env_options`` (a dict), ``algo_options``
@@ -281,5 +323,5 @@ def run(
         For bad input, before any work starts: ``GridError``, ``OptionError``,
         ``UnknownIdError``, ``BrokenEntryError``, ``GridTooLargeError`` or ``ValueError``.
     """
-    checked = plan(grid, yes=yes, references=references, **overrides)
+    checked = plan(grid, yes=yes, references=references, executor=executor, address=address, **overrides)
     return execute(checked, resume=resume, progress=progress, on_done=on_done)

@@ -193,7 +193,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     # Logs and CI have no terminal width; a fixed one keeps the table readable there.
     console = Console(width=None if sys.stdout.isatty() else 120)
     kwargs = _grid_arguments(args)
-    plan = api.plan(args.grid, yes=args.yes, **kwargs)
+    plan = api.plan(args.grid, yes=args.yes, executor=args.executor, address=args.address, **kwargs)
     requested = set(plan.requested)
     n_refs = sum(1 for c in plan.cells if c.cell.algo not in requested)
     grid = plan.grid
@@ -220,7 +220,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
             hint = "; --quick trains 250,000 frames each"
         console.print(f"learning algorithms ({', '.join(learners)}) train with {budget}{hint}")
 
-    progress_bars = plan.workers == 1 and not args.quiet
+    if plan.executor == "ray":
+        where = f"the Ray cluster at {plan.address}" if plan.address else f"a local Ray with {plan.workers} CPU(s)"
+        console.print(f"executor: ray, on {where}; every node must see {plan.out}")
+    progress_bars = plan.workers == 1 and plan.executor == "local" and not args.quiet
     started = time.perf_counter()
     with Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -356,7 +359,10 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--algo", help="comma-separated algorithm ids, or 'all' (default: all)")
     run.add_argument("--seeds", help="comma-separated seeds (default: 0,1,2)")
     run.add_argument("--out", help="results directory (default: results)")
-    run.add_argument("--workers", type=int, help="local worker processes (default: 1)")
+    run.add_argument("--workers", type=int, help="local worker processes, or the CPUs of a local Ray (default: 1)")
+    run.add_argument("--executor", choices=["local", "ray"], default="local",
+                     help="run cells locally (default) or as Ray tasks (needs the ray extra)")
+    run.add_argument("--address", help="with --executor ray: an existing cluster, e.g. auto (default: start a local Ray)")
     run.add_argument("--budget-fracs", help="evaluation budget fractions, each in (0, 1]")
     run.add_argument("--trials", type=int, help="trials per (trace, budget) (default: 4)")
     run.add_argument("--num-traces", type=int, help="test traces (default: 100)")
@@ -407,7 +413,9 @@ def _parser() -> argparse.ArgumentParser:
 def _user_error_types() -> tuple[type[BaseException], ...]:
     from .registry import BrokenEntryError, UnknownIdError
 
-    return (BadInput, ValueError, LookupError, UnknownIdError, BrokenEntryError, OSError)
+    from .ray_executor import RayUnavailableError
+
+    return (BadInput, ValueError, LookupError, UnknownIdError, BrokenEntryError, OSError, RayUnavailableError)
 
 
 def _one_line(exc: BaseException) -> str:

@@ -66,6 +66,7 @@ __all__ = [
     "cell_from_run",
     "LARGE",
     "FAILURE_FILE",
+    "EXECUTORS",
 ]
 
 #: Grids and tuning sweeps above this size need the user's confirmation (``--yes``).
@@ -79,10 +80,6 @@ ID_COLUMNS = ("run_id", "env_id", "env_config", "algo", "seed")
 
 def _canonical(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
-
-
-def _digest(obj: Any, size: int = 16) -> str:
-    return hashlib.blake2b(_canonical(obj).encode(), digest_size=size).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -685,6 +682,10 @@ def _run_checked(item: CheckedCell, out_dir: str, resume: bool) -> CellOutcome:
     return run_cell(item.cell, out_dir, resume=resume, fingerprint=item.fingerprint)
 
 
+#: Where cells run: this process or local worker processes ("local"), or Ray tasks ("ray").
+EXECUTORS = ("local", "ray")
+
+
 def run_grid(
     cells: Iterable[Cell | CheckedCell],
     out_dir: str | Path,
@@ -693,27 +694,42 @@ def run_grid(
     resume: bool = True,
     on_done: Callable[[CellOutcome], None] | None = None,
     progress: bool = False,
+    executor: str = "local",
+    address: str | None = None,
 ) -> list[CellOutcome]:
-    """Run every cell, in this process (``workers=1``) or in local worker processes.
+    """Run every cell: in this process, in local worker processes, or as Ray tasks.
 
-    Results do not depend on ``workers``: each cell seeds everything it uses from its own seed.
+    Results do not depend on ``workers`` or the executor: each cell seeds everything it uses from
+    its own seed, and writes its run directory itself.
 
     Args:
         cells: the cells, ideally checked with :func:`check_cells` (unchecked cells are checked
             one by one as they run, and fail with their reason).
-        out_dir: the results directory.
-        workers: worker processes.
+        out_dir: the results directory (with Ray on a cluster: a path every node can see).
+        workers: local worker processes (``"local"``), or the CPUs of the Ray cluster started
+            for the run (``"ray"`` without ``address``).
         resume: skip cells already finished and unchanged.
         on_done: called with each outcome as it completes (progress reporting).
         progress: let training show progress bars (in-process runs only).
+        executor: ``"local"`` or ``"ray"`` (needs the ``ray`` extra).
+        address: with ``"ray"``, an existing cluster's address (``"auto"`` finds the one
+            ``ray start --head`` started); None starts a local Ray for the run.
 
     Returns:
         The outcomes, in the order of ``cells``.
     """
+    if executor not in EXECUTORS:
+        raise ValueError(f"unknown executor {executor!r}; choose one of {', '.join(EXECUTORS)}")
     items = list(cells)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     outcomes: dict[int, CellOutcome] = {}
+    if executor == "ray":
+        from .ray_executor import run_on_ray
+
+        outcomes = run_on_ray(items, out, resume=resume, on_done=on_done, workers=workers, address=address)
+        _sweep_staging(out)
+        return [outcomes[i] for i in range(len(items))]
 
     def one(item: Cell | CheckedCell) -> CellOutcome:
         if isinstance(item, CheckedCell):
