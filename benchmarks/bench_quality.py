@@ -7,7 +7,9 @@
 Trains each algorithm with its default config (``algorithms/configs/<algo>.toml``: at most 10
 minutes of training) on each env and seed, evaluates it on the paper's protocol, and prints per
 (algorithm, env): the normalised score (mean over the 2,000 paired episodes of each seed, then over
-seeds) with a 95% percentile bootstrap interval over seeds, and the training frames per second.
+seeds) with a 95% percentile bootstrap interval over seeds, the training frames per second, frames
+and seconds, and how many runs the time limit stopped. The numbers come from
+``offbench.scores.summary_table``, the aggregation every offbench leaderboard uses.
 Targets: a2c-lstm >= 0.73 (the published policy), the best learned policy >= 0.90. Runs go to
 ``--out`` and finished ones are skipped, so an interrupted benchmark resumes.
 """
@@ -15,22 +17,18 @@ Targets: a2c-lstm >= 0.73 (the published policy), the best learned policy >= 0.9
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
-
-import numpy as np
 
 from offbench.pipeline import Cell, run_grid
-from offbench.results import load_episodes, read_run
-from offbench.scores import add_normalized_score
+from offbench.results import load_results
+from offbench.scores import summary_table
 
 LEARNERS = ("a2c-lstm", "ppo", "ppo-lstm", "dqn")
 
 
-def bootstrap_interval(values: np.ndarray, *, seed: int = 0, samples: int = 10_000) -> tuple[float, float]:
-    """95% percentile bootstrap interval of the mean of ``values`` (degenerate for one value)."""
-    rng = np.random.default_rng(seed)
-    draws = rng.choice(values, size=(samples, len(values)), replace=True).mean(axis=1)
-    return float(np.percentile(draws, 2.5)), float(np.percentile(draws, 97.5))
+def _time_limit(row) -> str:
+    if row.time_limit_known == 0:
+        return "unknown"
+    return f"{row.time_limit_hit} of {row.runs}" + (f" ({row.runs - row.time_limit_known} unknown)" if row.time_limit_known < row.runs else "")
 
 
 def main() -> None:
@@ -50,21 +48,21 @@ def main() -> None:
     for outcome in run_grid(cells, args.out, progress=True, on_done=lambda o: print(f"{o.cell.run_id}: {o.status} {o.error or ''}", flush=True)):
         if outcome.status == "failed":
             print(f"FAILED {outcome.cell.run_id}: {outcome.error}")
-    episodes = add_normalized_score(load_episodes(args.out)[0])
-    print("\n| algorithm | env | score (mean over seeds) | 95% bootstrap CI | seeds | train frames/s | frames | train s |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    results = load_results(args.out)
+    for line in results.left_out():
+        print(f"left out: {line}")
+    # The one aggregation every leaderboard uses: per-run mean scores, intervals over runs.
+    table = summary_table(results.episodes, results.runs).set_index(["env_id", "algo"])
+    print("\n| algorithm | env | score (mean over seeds) | 95% bootstrap CI | seeds | train frames/s | frames | train s | stopped by time limit |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for algo in algos:
         for env in envs:
-            part = episodes[(episodes.algo == algo) & (episodes.env_id == env)]
-            if part.empty:
+            if (env, algo) not in table.index:
                 continue
-            per_seed = part.groupby("seed")["score"].mean().to_numpy()
-            low, high = bootstrap_interval(per_seed)
-            trains = [read_run(Path(args.out) / run_id)["train"] for run_id in part["run_id"].unique()]
-            fps = np.mean([t["frames_per_s"] for t in trains])
-            frames = np.mean([t["frames"] for t in trains])
-            seconds = np.mean([t["seconds"] for t in trains])
-            print(f"| {algo} | {env} | {per_seed.mean():.3f} | [{low:.3f}, {high:.3f}] | {len(per_seed)} | {fps:,.0f} | {frames:,.0f} | {seconds:.0f} |")
+            rows = table.loc[[(env, algo)]]
+            for row in rows.itertuples(index=False):
+                print(f"| {algo} | {env} | {row.score:.3f} | [{row.score_low:.3f}, {row.score_high:.3f}] | {row.seeds} | "
+                      f"{row.train_frames_per_s:,.0f} | {row.train_frames:,.0f} | {row.train_seconds:.0f} | {_time_limit(row)} |")
 
 
 if __name__ == "__main__":

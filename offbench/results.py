@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import platform
 import subprocess
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,8 @@ __all__ = [
     "atomic_write_json",
     "atomic_write_parquet",
     "read_run",
+    "Results",
+    "load_results",
     "load_episodes",
     "ResultsError",
     "versions",
@@ -51,35 +54,156 @@ def read_run(run_dir: str | Path) -> dict[str, Any] | None:
         return None
 
 
-def load_episodes(results_dir: str | Path) -> tuple[pd.DataFrame, list[dict[str, Any]]]:
-    """Concatenate the episodes tables of every finished run under a directory.
+@dataclass
+class Results:
+    """Everything a results directory holds, and what was left out of it and why.
+
+    Attributes:
+        root: the results directory.
+        episodes: the rows of every finished (``ok``) run whose table is sound, concatenated.
+        runs: ``run_id -> run.json`` of those runs.
+        run_dirs: ``run_id -> run directory`` of those runs.
+        failed: the run.json of every failed run.
+        ignored: ``(path, reason)`` of everything else left out: an episodes table with no
+            run.json beside it, an unreadable run.json, an unreadable or truncated table, a table
+            whose row count or run_id disagrees with its run.json, a run not finished, a run id
+            seen twice.
+    """
+
+    root: Path
+    episodes: pd.DataFrame
+    runs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    run_dirs: dict[str, Path] = field(default_factory=dict)
+    failed: list[dict[str, Any]] = field(default_factory=list)
+    ignored: list[tuple[Path, str]] = field(default_factory=list)
+
+    def left_out(self) -> list[str]:
+        """One line per failed run and per ignored item: what a summary must say it left out."""
+        lines = []
+        for run in self.failed:
+            error = (str(run.get("error") or "").strip().splitlines() or ["no error recorded"])[0]
+            lines.append(f"failed run {run.get('run_id', '?')}: {error}")
+        lines.extend(f"ignored {path}: {reason}" for path, reason in self.ignored)
+        return lines
+
+
+def _expected_rows(run: dict[str, Any]) -> int | None:
+    """Rows the run's episodes table should have, from its run.json (None if it cannot say)."""
+    recorded = run.get("episodes")
+    if isinstance(recorded, int) and not isinstance(recorded, bool):
+        return recorded
+    protocol = (run.get("config") or {}).get("protocol")
+    if not isinstance(protocol, dict):
+        return None
+    try:
+        return int(protocol["num_traces"]) * len(protocol["budget_fracs"]) * int(protocol["trials"])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _table_problem(table: pd.DataFrame, run_id: str, run: dict[str, Any]) -> str | None:
+    """Why an episodes table disagrees with its run.json, or None when it agrees."""
+    if "run_id" not in table:
+        return "the episodes table has no run_id column"
+    ids = sorted(set(table["run_id"].astype(str)))
+    if ids != [run_id]:
+        shown = ", ".join(ids[:3]) + (", ..." if len(ids) > 3 else "") if ids else "none"
+        return f"the episodes table's run_id ({shown}) is not its run.json's ({run_id})"
+    expected = _expected_rows(run)
+    if expected is not None and len(table) != expected:
+        return f"the episodes table has {len(table)} rows; its run.json's protocol makes {expected}"
+    return None
+
+
+def load_results(results_dir: str | Path) -> Results:
+    """Read every run under a directory, keeping the sound finished runs and saying what was not.
+
+    Run directories are found by their ``run.json`` (at any depth); episodes tables without one
+    are found too, and listed as ignored. A finished run's table is kept only if it reads in full
+    and agrees with its run.json (its run_id, and as many rows as its protocol makes).
+
+    Args:
+        results_dir: a directory of run directories (``offbench run --out``), gathered from anywhere.
 
     Returns:
-        ``(episodes, failed)``: all rows of runs whose status is ``ok``, and the run.json of
-        every run that failed (so callers can say which were left out).
+        The :class:`Results`; ``ignored`` is sorted by path.
 
     Raises:
-        ResultsError: if the directory does not exist, holds no finished run, or a table is corrupt.
+        ResultsError: if the directory does not exist or holds no finished run (the message
+            counts the failed and ignored ones and gives the first reason).
     """
     root = Path(results_dir)
     if not root.is_dir():
         raise ResultsError(f"results directory not found: {root}")
-    frames, failed = [], []
-    for run_file in sorted(root.rglob(RUN_FILE)):
-        run = read_run(run_file.parent)
-        if run is None:
-            raise ResultsError(f"{run_file} is not valid JSON")
-        if run.get("status") != "ok":
-            failed.append(run)
-            continue
-        table = run_file.parent / EPISODES_FILE
+    frames: list[pd.DataFrame] = []
+    results = Results(root=root, episodes=pd.DataFrame())
+    run_files = sorted(root.rglob(RUN_FILE))
+    with_run = {path.parent for path in run_files}
+    for table in sorted(root.rglob(EPISODES_FILE)):
+        if table.parent not in with_run:
+            results.ignored.append((table, f"an episodes table with no {RUN_FILE} beside it (an unfinished or partly copied run)"))
+    for run_file in run_files:
+        run_dir = run_file.parent
         try:
-            frames.append(pd.read_parquet(table))
-        except Exception as exc:
-            raise ResultsError(f"{table} cannot be read: {exc}") from exc
+            run = json.loads(run_file.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            results.ignored.append((run_file, f"cannot be read as JSON: {str(exc).splitlines()[0]}"))
+            continue
+        if not isinstance(run, dict):
+            results.ignored.append((run_file, "not a JSON object"))
+            continue
+        status = run.get("status")
+        if status == "failed":
+            results.failed.append(run)
+            continue
+        if status != "ok":
+            results.ignored.append((run_file, f"status {status!r}, not a finished run"))
+            continue
+        run_id = str(run.get("run_id") or run_dir.name)
+        table_path = run_dir / EPISODES_FILE
+        if not table_path.exists():
+            results.ignored.append((run_dir, f"{RUN_FILE} says ok but there is no {EPISODES_FILE}"))
+            continue
+        if run_id in results.runs:
+            results.ignored.append((run_dir, f"run {run_id} is already read from {results.run_dirs[run_id]}"))
+            continue
+        try:
+            table = pd.read_parquet(table_path)
+        except Exception as exc:  # pyarrow raises several types for torn or foreign files
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            results.ignored.append((table_path, f"cannot be read (truncated or not Parquet): {reason}"))
+            continue
+        problem = _table_problem(table, run_id, run)
+        if problem is not None:
+            results.ignored.append((table_path, problem))
+            continue
+        frames.append(table)
+        results.runs[run_id] = run
+        results.run_dirs[run_id] = run_dir
+    results.ignored.sort(key=lambda item: str(item[0]))
     if not frames:
-        raise ResultsError(f"no finished runs under {root} ({len(failed)} failed)")
-    return pd.concat(frames, ignore_index=True), failed
+        why = f"; first ignored: {results.ignored[0][0]}: {results.ignored[0][1]}" if results.ignored else ""
+        raise ResultsError(
+            f"no finished runs under {root} ({len(results.failed)} failed, {len(results.ignored)} ignored{why})"
+        )
+    results.episodes = pd.concat(frames, ignore_index=True)
+    return results
+
+
+def load_episodes(results_dir: str | Path) -> tuple[pd.DataFrame, list[dict[str, Any]]]:
+    """Concatenate the episodes tables of every finished run under a directory.
+
+    A thin wrapper of :func:`load_results` for callers that need only the rows and the failures.
+
+    Returns:
+        ``(episodes, failed)``: all rows of sound finished runs, and the run.json of every run
+        that failed.
+
+    Raises:
+        ResultsError: if the directory does not exist or holds no finished run.
+    """
+    results = load_results(results_dir)
+    return results.episodes, results.failed
 
 
 def git_commit(path: str | Path | None = None) -> str | None:

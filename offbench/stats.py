@@ -1,4 +1,4 @@
-"""Leaderboard statistics after rliable's recommendations, on numpy alone.
+"""Leaderboard statistics after rliable's recommendations, on ``scipy.stats.bootstrap``.
 
 The unit of analysis is the *run*: one (env, policy, seed) cell, scored by the mean normalised
 score over its evaluation episodes. Envs are the *strata* (rliable's tasks). Point estimates are
@@ -7,9 +7,15 @@ come from a stratified bootstrap: runs are resampled with replacement within eac
 independently of the others, the statistic is recomputed on every resample, and the interval is the
 percentile interval of those values (rliable's default method).
 
-rliable itself is not a dependency: it does not install next to pandas 3. Everything here is
-vectorised over bootstrap resamples, and every random function takes a ``seed`` (an int, or a
-:class:`numpy.random.Generator` to draw from), so the same seed gives the same numbers.
+The resampling is :func:`scipy.stats.bootstrap`'s: every stratum is one of its samples, and a
+multi-sample bootstrap resamples each sample on its own, which is exactly a stratified bootstrap.
+This module adds only what scipy lacks: the interquartile mean, strata of a single run (scipy needs
+two observations per sample; a single run is the same in every resample, so it is held fixed),
+probability of improvement and performance profiles.
+
+rliable itself is not a dependency: it does not install next to pandas 3. Every random function
+takes a ``seed`` (an int, or a :class:`numpy.random.Generator` to draw from), so the same seed
+gives the same numbers in any process.
 
 The interquartile mean uses fractional trimming: it is the mean of the empirical distribution
 restricted to its 25th-75th percentile range. It equals ``scipy.stats.trim_mean(x, 0.25)`` (what
@@ -26,10 +32,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+import scipy.stats
 
 __all__ = [
     "Interval",
     "AGGREGATES",
+    "DEFAULT_REPS",
     "interquartile_mean",
     "bootstrap_samples",
     "percentile_interval",
@@ -47,7 +55,7 @@ __all__ = [
 
 #: Bootstrap resamples when the caller does not say (rliable's examples use 2,000 and up).
 DEFAULT_REPS = 2000
-#: Resampled values held in memory at once; larger bootstraps run in chunks of resamples.
+#: Resampled values held in memory at once; larger bootstraps run in batches of resamples.
 _CHUNK_ELEMENTS = 4_000_000
 
 SeedLike = int | np.random.Generator
@@ -118,15 +126,76 @@ def _as_strata(values: np.ndarray | Sequence) -> list[np.ndarray]:
     return strata
 
 
-def _chunks(reps: int, width: int) -> list[int]:
-    """Resamples per chunk so a chunk holds at most about ``_CHUNK_ELEMENTS`` values."""
-    size = max(1, _CHUNK_ELEMENTS // max(1, width))
-    return [min(size, reps - start) for start in range(0, reps, size)]
+def _check_reps(reps: int, confidence: float) -> None:
+    if reps < 1:
+        raise ValueError(f"reps must be >= 1, got {reps}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
 
 
-def _resample(values: np.ndarray, reps: int, rng: np.random.Generator) -> np.ndarray:
-    """``reps`` resamples with replacement of a 1-D array, as rows of a ``(reps, n)`` array."""
-    return values[rng.integers(0, values.size, size=(reps, values.size))]
+def _hold_fixed(samples: list[np.ndarray], statistic: Callable[..., np.ndarray]) -> tuple[list[np.ndarray], Callable[..., np.ndarray]]:
+    """The samples scipy can resample, and the statistic with the single-value samples put back.
+
+    A sample with one observation (a stratum of one run) is the same in every resample; scipy
+    refuses it, so it is left out of the resampling and broadcast back beside the resampled ones.
+    """
+    moving = [s for s in samples if s.shape[-1] > 1]
+
+    def with_fixed(*resampled: np.ndarray, axis: int = -1) -> np.ndarray:
+        like = resampled[0]
+        it = iter(resampled)
+        args = []
+        for sample in samples:
+            if sample.shape[-1] > 1:
+                args.append(next(it))
+                continue
+            # (..., 1) against resamples (..., k, n): add the resample axes, then broadcast.
+            extra = like.ndim - sample.ndim
+            shaped = sample.reshape(sample.shape[:-1] + (1,) * extra + (1,))
+            args.append(np.broadcast_to(shaped, like.shape[:-1] + (1,)))
+        return statistic(*args)
+
+    return moving, with_fixed
+
+
+def _bootstrap(
+    samples: list[np.ndarray],
+    statistic: Callable[..., np.ndarray],
+    *,
+    reps: int,
+    confidence: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stratified percentile bootstrap through :func:`scipy.stats.bootstrap`.
+
+    Args:
+        samples: arrays with observations along the last axis; each is resampled on its own.
+        statistic: ``statistic(*samples)`` reduces the last axis of each (leading axes broadcast).
+        reps: resamples.
+        confidence: interval coverage.
+        rng: the generator every resample draws from.
+
+    Returns:
+        ``(distribution, low, high)``: the statistic on each resample (resamples first) and the
+        percentile interval.
+    """
+    _check_reps(reps, confidence)
+    moving, wrapped = _hold_fixed(samples, statistic)
+    if not moving:
+        value = np.asarray(statistic(*samples), dtype=float)
+        return np.broadcast_to(value, (reps, *value.shape)).copy(), value, value
+    width = sum(s.size for s in moving)
+    result = scipy.stats.bootstrap(
+        moving, wrapped, n_resamples=reps, batch=max(1, _CHUNK_ELEMENTS // width), vectorized=True,
+        axis=-1, confidence_level=confidence, method="percentile", rng=rng,
+    )
+    distribution = np.moveaxis(np.asarray(result.bootstrap_distribution, dtype=float), -1, 0)
+    return distribution, np.asarray(result.confidence_interval.low), np.asarray(result.confidence_interval.high)
+
+
+def _concatenated(statistic: Statistic) -> Callable[..., np.ndarray]:
+    """A statistic of strata side by side (what the pooled aggregates are) as a multi-sample one."""
+    return lambda *strata, axis=-1: statistic(np.concatenate(strata, axis=-1))
 
 
 # -------------------------------------------------------------------- point estimates
@@ -194,23 +263,18 @@ def bootstrap_samples(
 
     Args:
         strata: a 1-D array (one stratum), a ``runs x strata`` matrix, or a list of 1-D arrays.
-        statistic: maps a ``(k, N)`` array to ``(k,)`` or ``(k, ...)``, row by row.
+        statistic: maps a ``(k, N)`` array to ``(k,)``, row by row.
         reps: number of resamples.
         seed: int seed or Generator.
 
     Returns:
-        The statistic of each resample, shape ``(reps, ...)``.
+        The statistic of each resample, shape ``(reps,)``.
     """
     groups = _as_strata(strata)
-    if reps < 1:
-        raise ValueError(f"reps must be >= 1, got {reps}")
-    rng = derive_rng(seed, "bootstrap")
-    width = sum(g.size for g in groups)
-    parts = []
-    for size in _chunks(reps, width):
-        resample = np.concatenate([_resample(g, size, rng) for g in groups], axis=1)
-        parts.append(np.asarray(statistic(resample)))
-    return np.concatenate(parts, axis=0)
+    distribution, _, _ = _bootstrap(
+        groups, _concatenated(statistic), reps=reps, confidence=0.95, rng=derive_rng(seed, "bootstrap")
+    )
+    return distribution
 
 
 def percentile_interval(samples: np.ndarray, confidence: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
@@ -228,6 +292,11 @@ def percentile_interval(samples: np.ndarray, confidence: float = 0.95) -> tuple[
     tail = (1.0 - confidence) / 2.0
     low, high = np.quantile(samples, [tail, 1.0 - tail], axis=0)
     return low, high
+
+
+def _interval(point: float, low: float, high: float) -> Interval:
+    # Rounding in the quantiles can put a zero-width interval a hair off its point.
+    return Interval(float(point), float(min(low, point)), float(max(high, point)))
 
 
 def interval_estimate(
@@ -252,10 +321,10 @@ def interval_estimate(
     """
     groups = _as_strata(strata)
     point = float(np.asarray(statistic(np.concatenate(groups)[None, :]))[0])
-    samples = bootstrap_samples(groups, statistic, reps=reps, seed=seed)
-    low, high = percentile_interval(samples, confidence)
-    # Rounding in the quantiles can put a zero-width interval a hair off its point.
-    return Interval(point, float(min(low, point)), float(max(high, point)))
+    _, low, high = _bootstrap(
+        groups, _concatenated(statistic), reps=reps, confidence=confidence, rng=derive_rng(seed, "bootstrap")
+    )
+    return _interval(point, low, high)
 
 
 def aggregate_estimates(
@@ -329,9 +398,10 @@ def _strata_of(runs: pd.DataFrame, stratum: str, value: str) -> list[np.ndarray]
 def aggregate_table(
     runs: pd.DataFrame,
     *,
-    by: str = "algo",
+    by: str | Sequence[str] = "algo",
     stratum: str = "env",
     value: str = "score",
+    metrics: Sequence[str] = ("iqm", "mean", "median"),
     reps: int = DEFAULT_REPS,
     confidence: float = 0.95,
     seed: int = 0,
@@ -340,37 +410,39 @@ def aggregate_table(
 
     Args:
         runs: one row per run (see :func:`run_scores`).
-        by: the column of groups to compare.
+        by: the column(s) of groups to compare.
         stratum: the column of strata (resampling happens within each).
         value: the per-run score column.
+        metrics: names from :data:`AGGREGATES`.
         reps: bootstrap resamples.
         confidence: interval coverage.
         seed: int seed; each group's stream derives from ``(seed, group)``.
 
     Returns:
-        One row per group: ``by``, ``runs``, ``strata``, and ``iqm``, ``iqm_low``, ``iqm_high``,
-        and the same for ``mean`` and ``median``.
+        One row per group: the ``by`` column(s), ``runs``, ``strata``, and per metric its point
+        estimate and ``<metric>_low``, ``<metric>_high``.
     """
+    keys = [by] if isinstance(by, str) else list(by)
     rows = []
-    for group, frame in runs.groupby(by, sort=True):
+    for group, frame in runs.groupby(keys, sort=True):
+        names = group if isinstance(group, tuple) else (group,)
         estimates = aggregate_estimates(
-            _strata_of(frame, stratum, value), reps=reps, confidence=confidence, seed=derive_rng(seed, by, group)
+            _strata_of(frame, stratum, value), metrics=metrics, reps=reps, confidence=confidence,
+            seed=derive_rng(seed, *keys, *names),
         )
-        row = {by: group, "runs": len(frame), "strata": frame[stratum].nunique()}
+        row = {**dict(zip(keys, names)), "runs": len(frame), "strata": frame[stratum].nunique()}
         for name, est in estimates.items():
             row.update({name: est.point, f"{name}_low": est.low, f"{name}_high": est.high})
         rows.append(row)
-    return pd.DataFrame(rows)
+    columns = [*keys, "runs", "strata", *[f"{m}{s}" for m in metrics for s in ("", "_low", "_high")]]
+    return pd.DataFrame(rows, columns=columns)
 
 
 # ---------------------------------------------------------- probability of improvement
-def _poi_one(x: np.ndarray, y: np.ndarray, paired: bool) -> np.ndarray:
-    """P(X > Y) within one stratum for ``(k, n)`` and ``(k, m)`` resamples, ties counting 1/2."""
-    if paired:
-        wins = (x > y).astype(float) + 0.5 * (x == y)
-        return wins.mean(axis=-1)
-    wins = (x[:, :, None] > y[:, None, :]).astype(float) + 0.5 * (x[:, :, None] == y[:, None, :])
-    return wins.mean(axis=(-2, -1))
+def _wins(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """P(X > Y) over every (x_i, y_j) pair along the last axes, ties counting 1/2."""
+    a, b = x[..., :, None], y[..., None, :]
+    return ((a > b) + 0.5 * (a == b)).mean(axis=(-2, -1))
 
 
 def _check_pairs(xs: list[np.ndarray], ys: list[np.ndarray], paired: bool) -> None:
@@ -378,6 +450,11 @@ def _check_pairs(xs: list[np.ndarray], ys: list[np.ndarray], paired: bool) -> No
         raise ValueError(f"X has {len(xs)} strata and Y has {len(ys)}; they must match")
     if paired and any(a.size != b.size for a, b in zip(xs, ys)):
         raise ValueError("paired comparison needs as many runs of X as of Y in every stratum")
+
+
+def _pair_wins(xs: list[np.ndarray], ys: list[np.ndarray]) -> list[np.ndarray]:
+    """Per stratum, each (x_i, y_i) pair's outcome: 1 if x_i wins, 1/2 for a tie, else 0."""
+    return [(a > b) + 0.5 * (a == b) for a, b in zip(xs, ys)]
 
 
 def probability_of_improvement(
@@ -399,25 +476,9 @@ def probability_of_improvement(
     """
     xs, ys = _as_strata(x), _as_strata(y)
     _check_pairs(xs, ys, paired)
-    return float(np.mean([_poi_one(a[None, :], b[None, :], paired)[0] for a, b in zip(xs, ys)]))
-
-
-def _poi_samples(xs: list[np.ndarray], ys: list[np.ndarray], paired: bool, reps: int,
-                 rng: np.random.Generator) -> np.ndarray:
-    """P(X > Y) on ``reps`` resamples: X's and Y's runs resampled independently per stratum
-    (jointly, as pairs, when ``paired``)."""
-    totals = np.zeros(reps)
-    for a, b in zip(xs, ys):
-        width = a.size * (1 if paired else b.size)
-        start = 0
-        for size in _chunks(reps, width):
-            if paired:
-                index = rng.integers(0, a.size, size=(size, a.size))
-                totals[start:start + size] += _poi_one(a[index], b[index], True)
-            else:
-                totals[start:start + size] += _poi_one(_resample(a, size, rng), _resample(b, size, rng), False)
-            start += size
-    return totals / len(xs)
+    if paired:
+        return float(np.mean([w.mean() for w in _pair_wins(xs, ys)]))
+    return float(np.mean([_wins(a, b) for a, b in zip(xs, ys)]))
 
 
 def probability_of_improvement_interval(
@@ -445,9 +506,22 @@ def probability_of_improvement_interval(
     xs, ys = _as_strata(x), _as_strata(y)
     _check_pairs(xs, ys, paired)
     point = probability_of_improvement(xs, ys, paired=paired)
-    samples = _poi_samples(xs, ys, paired, reps, derive_rng(seed, "poi"))
-    low, high = percentile_interval(samples, confidence)
-    return Interval(point, float(min(low, point)), float(max(high, point)))
+    rng = derive_rng(seed, "poi")
+    if paired:
+        # A pair's outcome is one observation: resampling pairs is resampling their outcomes.
+        samples = _pair_wins(xs, ys)
+
+        def statistic(*wins: np.ndarray, axis: int = -1) -> np.ndarray:
+            return np.mean([w.mean(axis=-1) for w in wins], axis=0)
+    else:
+        # X's and Y's runs of every stratum are separate samples, each resampled on its own.
+        samples = [s for pair in zip(xs, ys) for s in pair]
+
+        def statistic(*parts: np.ndarray, axis: int = -1) -> np.ndarray:
+            return np.mean([_wins(parts[i], parts[i + 1]) for i in range(0, len(parts), 2)], axis=0)
+
+    _, low, high = _bootstrap(samples, statistic, reps=reps, confidence=confidence, rng=rng)
+    return _interval(point, low, high)
 
 
 def improvement_matrix(
@@ -503,7 +577,7 @@ def improvement_matrix(
 
 # ------------------------------------------------------------------ performance profiles
 def _fractions_above(strata: Sequence, taus: np.ndarray) -> list[np.ndarray]:
-    """Per stratum, a ``(runs, taus)`` array: the fraction of each run's values above each tau."""
+    """Per stratum, a ``(taus, runs)`` array: the fraction of each run's values above each tau."""
     if not len(strata):
         raise ValueError("a performance profile needs at least one stratum")
     out = []
@@ -513,7 +587,7 @@ def _fractions_above(strata: Sequence, taus: np.ndarray) -> list[np.ndarray]:
             raise ValueError("every stratum and every run of a profile needs at least one value")
         if any(not np.isfinite(r).all() for r in runs):
             raise ValueError("profile values must be finite")
-        out.append(np.stack([(r[:, None] > taus[None, :]).mean(axis=0) for r in runs]))
+        out.append(np.stack([(r[:, None] > taus[None, :]).mean(axis=0) for r in runs], axis=-1))
     return out
 
 
@@ -530,7 +604,8 @@ def performance_profile(
     A stratum is a sequence of runs; a run is either one number (its score: a *run-score*
     profile, the fraction of runs above tau) or an array of its episodes' scores (an
     *episode-score* profile: each run counts the fraction of its episodes above tau). Runs are
-    resampled within each stratum, and strata are averaged with equal weight, as rliable does.
+    resampled within each stratum (a run's whole curve at once), and strata are averaged with
+    equal weight, as rliable does.
 
     Args:
         strata: e.g. ``[[0.2, 0.5, 0.9]]`` (one env, three runs) or ``[[ep_scores_seed0, ...]]``.
@@ -544,13 +619,12 @@ def performance_profile(
     """
     taus = np.asarray(taus, dtype=float).reshape(-1)
     fractions = _fractions_above(strata, taus)
-    point = np.mean([f.mean(axis=0) for f in fractions], axis=0)
-    rng = derive_rng(seed, "profile")
-    samples = np.zeros((reps, taus.size))
-    for f in fractions:
-        index = rng.integers(0, f.shape[0], size=(reps, f.shape[0]))
-        samples += f[index].mean(axis=1)
-    low, high = percentile_interval(samples / len(fractions), confidence)
+
+    def statistic(*parts: np.ndarray, axis: int = -1) -> np.ndarray:
+        return np.mean([f.mean(axis=-1) for f in parts], axis=0)
+
+    point = statistic(*fractions)
+    _, low, high = _bootstrap(fractions, statistic, reps=reps, confidence=confidence, rng=derive_rng(seed, "profile"))
     return pd.DataFrame({"tau": taus, "point": point, "low": np.minimum(low, point), "high": np.maximum(high, point)})
 
 

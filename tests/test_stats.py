@@ -77,10 +77,33 @@ def test_interval_holds_the_point_and_stays_within_the_data():
 
 
 def test_chunked_bootstrap_gives_every_resample(monkeypatch):
+    # Chunks are scipy's ``batch`` now: a tiny budget of values per chunk still gives every resample.
     monkeypatch.setattr(stats, "_CHUNK_ELEMENTS", 7)
     samples = stats.bootstrap_samples([[1.0, 2.0, 3.0], [4.0]], stats.AGGREGATES["mean"], reps=10, seed=0)
     assert samples.shape == (10,)
     assert ((samples >= 1.75) & (samples <= 3.25)).all()  # (x1 + x2 + x3 + 4) / 4 with each x in [1, 3]
+
+
+def test_intervals_are_scipy_bootstrap_percentile_intervals():
+    # One stratum: the interval is exactly scipy.stats.bootstrap's, drawn from the derived stream.
+    x = np.random.default_rng(2).normal(size=9)
+    est = stats.interval_estimate(x, stats.AGGREGATES["mean"], reps=700, seed=5)
+    ref = scipy.stats.bootstrap(
+        (x,), lambda a, axis=-1: a.mean(axis=-1), n_resamples=700, vectorized=True, axis=-1,
+        method="percentile", rng=stats.derive_rng(5, "bootstrap"),
+    )
+    assert (est.low, est.high) == pytest.approx((ref.confidence_interval.low, ref.confidence_interval.high))
+    assert est.point == pytest.approx(x.mean())
+
+
+def test_a_stratum_of_one_run_is_the_same_in_every_resample():
+    # scipy needs two observations per sample; a single run is held fixed instead. The pooled mean
+    # of [0.5] and a resample of [0.1, 0.9] can only be (0.5 + 0.1 + 0.1)/3, (0.5 + 0.1 + 0.9)/3 or
+    # (0.5 + 0.9 + 0.9)/3.
+    samples = stats.bootstrap_samples([[0.5], [0.1, 0.9]], stats.AGGREGATES["mean"], reps=400, seed=0)
+    np.testing.assert_allclose(np.unique(samples.round(12)), np.array([0.7, 1.5, 2.3]) / 3)
+    lone = stats.aggregate_estimates([[0.4], [0.6]], reps=50, seed=0)["mean"]
+    assert (lone.point, lone.low, lone.high) == pytest.approx((0.5, 0.5, 0.5))
 
 
 def test_percentile_interval_and_bad_arguments():

@@ -1,0 +1,70 @@
+"""``write_report``: load, analyse, draw, render and write a results directory's report."""
+
+from __future__ import annotations
+
+import shlex
+from pathlib import Path
+
+from .. import stats
+from ..atomic import atomic_write_bytes, atomic_write_text
+from .analysis import analyse
+from .document import document
+from .figures import Plots, block_figures, plotting
+from .loading import check_out_dir, load
+from .render import to_html, to_markdown
+
+__all__ = ["REPORT_FILES", "write_report"]
+
+#: The two documents every report holds (figures come beside them).
+REPORT_FILES = ("leaderboard.md", "index.html")
+
+
+def write_report(
+    results_dir: str | Path,
+    out_dir: str | Path | None = None,
+    *,
+    seed: int = 0,
+    command: str | None = None,
+    reps: int = stats.DEFAULT_REPS,
+) -> Path:
+    """Write the leaderboard, the HTML page and the figures of a results directory.
+
+    Args:
+        results_dir: a directory of run directories (``offbench run --out``).
+        out_dir: where the report goes (default: ``results_dir/report``); a directory.
+        seed: seed of every bootstrap (same seed, same numbers and figures).
+        command: the command line to record in the provenance block (default: the equivalent
+            ``offbench report`` command).
+        reps: bootstrap resamples per interval.
+
+    Returns:
+        The report directory, holding ``leaderboard.md``, ``index.html`` and the PNG figures.
+
+    Raises:
+        ReportError: for a missing or empty results directory, an ``out_dir`` that is a file,
+            missing columns, or a block without all-robot and oracle runs.
+        ResultsError: when no run under the directory finished.
+    """
+    root = Path(results_dir)
+    out = Path(out_dir) if out_dir is not None else root / "report"
+    check_out_dir(out)
+    if command is None:
+        parts = ["offbench", "report", str(results_dir)]
+        parts += ["--out", str(out_dir)] if out_dir is not None else []
+        parts += ["--seed", str(seed)] if seed != 0 else []
+        command = shlex.join(parts)
+    plotting()  # a missing extra fails here, before any work
+    analysis = analyse(load(root), seed=seed, reps=reps)
+    plots = Plots(sorted(set(analysis.results.episodes["algo"])), seed=seed, reps=reps)
+    for block in analysis.blocks:
+        block.figures = block_figures(block, plots)
+    for sweep in analysis.sweeps:
+        sweep.figures = [plots.capacity_sweep(sweep)]
+    blocks = document(analysis, command=command)
+    figures = [fig for block in analysis.blocks for fig in block.figures]
+    figures += [fig for sweep in analysis.sweeps for fig in sweep.figures]
+    for fig in figures:
+        atomic_write_bytes(out / fig.name, fig.png)
+    atomic_write_text(out / "leaderboard.md", to_markdown(blocks))
+    atomic_write_text(out / "index.html", to_html(blocks))
+    return out
