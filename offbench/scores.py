@@ -50,7 +50,7 @@ SUMMARY_COLUMNS = (
     "runs", "seeds", "seed_list", "episodes", "scored",
     "mean_return", "median_return", "loss_term", "cost_term",
     "score", "score_low", "score_high", "iqm", "iqm_low", "iqm_high",
-    "cloud_queries", "accuracy", "masked_actions", "masked_episodes",
+    "cloud_queries", "accuracy", "masked", "masked_actions", "masked_episodes",
     "learned", "train_budget", "train_frames", "train_seconds", "train_frames_per_s",
     "time_limit_hit", "time_limit_known",
 )
@@ -257,7 +257,8 @@ def summary_table(
         terms; ``score`` (mean over runs of the per-run mean score) and ``iqm`` (interquartile mean
         over runs), each with ``_low``/``_high`` bootstrap intervals over runs (NaN when no episode
         is scored); mean cloud queries and accuracy per episode; ``masked_actions`` (mean per
-        episode; NaN when the tables do not record it) and ``masked_episodes``; and for learned
+        episode; NaN when the tables do not record it), ``masked_episodes`` and ``masked`` (the flag:
+        some action was masked); and for learned
         policies the training budget name(s), mean frames reached, seconds and frames/s,
         ``time_limit_hit`` (runs the time limit stopped) of ``time_limit_known`` (runs that record
         it). Sorted by block, then best IQM first.
@@ -287,6 +288,7 @@ def summary_table(
             "cost_term": frame["cost_term"].mean() if "cost_term" in frame else np.nan,
             "cloud_queries": frame["cloud_queries"].mean() if "cloud_queries" in frame else np.nan,
             "accuracy": frame["accuracy"].mean() if "accuracy" in frame else np.nan,
+            "masked": bool(np.isfinite(masked_mean) and masked_mean > 0),
             "masked_actions": masked_mean,
             "masked_episodes": masked_count,
         }

@@ -1,7 +1,8 @@
 """Leaderboard statistics after rliable's recommendations, on ``scipy.stats.bootstrap``.
 
 The unit of analysis is the *run*: one (env, policy, seed) cell, scored by the mean normalised
-score over its evaluation episodes. Envs are the *strata* (rliable's tasks). Point estimates are
+score over its evaluation episodes. Envs (in reports: blocks, an env with its options and
+evaluation protocol) are the *strata* (rliable's tasks). Point estimates are
 interquartile means, means and medians over the runs of every stratum pooled together; intervals
 come from a stratified bootstrap: runs are resampled with replacement within each stratum,
 independently of the others, the statistic is recomputed on every resample, and the interval is the

@@ -432,28 +432,29 @@ def test_seed_curves_by_hand(tmp_path):
 
 
 # ------------------------------------------------------------------ link scenarios
-def _link_run(root: Path, algo: str, returns, capacity: float, *, delay, answers, lost, bytes_sent=426_000.0,
+def _link_run(root: Path, algo: str, returns, capacity: float, *, queries, delay, answers, lost, bytes_sent=426_000.0,
               step_seconds: float | None = 0.1) -> Path:
     env = {"env_id": "Lidar-v0", "horizon": 80, "network": {"name": "wifi", "capacity_mbps": capacity}}
     if step_seconds is not None:
         env["step_seconds"] = step_seconds
-    columns = {"mean_cloud_delay": delay, "cloud_answers": answers, "lost_requests": lost, "bytes_sent": bytes_sent}
+    columns = {"cloud_queries": queries, "mean_cloud_delay": delay, "cloud_answers": answers, "lost_requests": lost,
+               "bytes_sent": bytes_sent}
     return _write_run(root, "Lidar-v0", algo, returns, env_options={"capacity": capacity}, columns=columns, run={"env": env})
 
 
 def test_link_section_delays_rates_and_capacity(tmp_path):
     for capacity in (5.0, 20.0):
-        quiet = dict(delay=0.0, answers=0.0, lost=0.0, bytes_sent=0.0)
+        quiet = dict(queries=0.0, delay=0.0, answers=0.0, lost=0.0, bytes_sent=0.0)
         _link_run(tmp_path, "all-robot", [-100.0], capacity, **quiet)
-        _link_run(tmp_path, "oracle", [0.0], capacity, delay=[0.0, 1.0, 2.0, 1.0], answers=2.0, lost=0.0)
-        _link_run(tmp_path, "greedy", [-80.0 if capacity == 5.0 else -40.0], capacity,
+        _link_run(tmp_path, "oracle", [0.0], capacity, queries=2.0, delay=[0.0, 1.0, 2.0, 1.0], answers=2.0, lost=0.0)
+        _link_run(tmp_path, "greedy", [-80.0 if capacity == 5.0 else -40.0], capacity, queries=[10.0, 9.0, 2.0, 6.0],
                   delay=[4.0, 6.0, 8.0, 6.0], answers=[8.0, 8.0, 0.0, 4.0], lost=[1.0, 0.0, 2.0, 1.0])
     out = write_report(tmp_path, tmp_path / "report", reps=50)
     markdown = (out / "leaderboard.md").read_text()
     block = 'Lidar-v0 {"capacity":5.0}'
     link = _by_policy(_sections(markdown)[f"{block}: the link"])
     greedy = link["greedy"]
-    assert greedy["answers/ep"] == "5.00" and greedy["lost requests/ep"] == "1.00"
+    assert greedy["cloud requests/ep"] == "6.75" and greedy["answers/ep"] == "5.00" and greedy["lost requests/ep"] == "1.00"
     # Delay over episodes with an answer (the third has none): (4 + 6 + 6) / 3 steps, 0.1 s each.
     assert greedy["mean delay (steps)"] == "5.33" and greedy["mean delay (s)"] == "0.533"
     # 5 answers per 8-second episode; 426 kB x 8 / 8 s = 0.426 Mbit/s of bytes sent.

@@ -129,8 +129,8 @@ def test_masked_actions_are_counted_and_missing_ones_are_unknown():
     frame = pd.concat([*_block(), _episodes("x", [-5.0] * 4, masked_actions=[0, 2, 0, 4]),
                        _episodes("y", [-5.0] * 4, masked_actions=0)], ignore_index=True)
     row = scores.summary_table(frame, reps=REPS).set_index("algo")
-    assert row.loc["x", "masked_actions"] == 1.5 and row.loc["x", "masked_episodes"] == 2
-    assert row.loc["y", "masked_actions"] == 0 and row.loc["y", "masked_episodes"] == 0
+    assert row.loc["x", "masked_actions"] == 1.5 and row.loc["x", "masked_episodes"] == 2 and row.loc["x", "masked"]
+    assert row.loc["y", "masked_actions"] == 0 and row.loc["y", "masked_episodes"] == 0 and not row.loc["y", "masked"]
     # The references' tables (older) lack the column: unknown, not zero.
     assert np.isnan(row.loc["oracle", "masked_actions"])
 
@@ -187,3 +187,25 @@ def test_overall_table_is_stratified_over_blocks():
 def test_block_label():
     assert scores.block_label("E-v0") == "E-v0"
     assert scores.block_label("E-v0", '{"a":1}', "4x[0.5]x1") == 'E-v0 {"a":1}, protocol 4x[0.5]x1'
+
+
+def test_same_numbers_in_another_process_with_another_hash_seed(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    values = np.random.default_rng(1).uniform(-100.0, 0.0, size=(5, 4))
+    frame = pd.concat([*_block(), *[_episodes(a, values[s], seed=s) for s in range(5) for a in ("x", "y")]],
+                      ignore_index=True)
+    frame.to_parquet(tmp_path / "episodes.parquet")
+    script = ("import sys, pandas as pd; from offbench.scores import summary_table;"
+              "summary_table(pd.read_parquet(sys.argv[1]), seed=7, reps=300).to_csv(sys.argv[2], index=False)")
+    outputs = []
+    for hash_seed in ("1", "4242"):
+        out = tmp_path / f"summary{hash_seed}.csv"
+        done = subprocess.run([sys.executable, "-c", script, str(tmp_path / "episodes.parquet"), str(out)],
+                              env={**os.environ, "PYTHONHASHSEED": hash_seed}, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        outputs.append(out.read_text())
+    assert outputs[0] == outputs[1]
+    assert pd.read_csv(tmp_path / "summary1.csv")["iqm_low"].notna().all()

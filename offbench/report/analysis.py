@@ -95,7 +95,7 @@ class BlockResult:
     @property
     def masked(self) -> list[str]:
         """Policies that took masked (invalid) actions."""
-        return [a for a, m in zip(self.table["algo"], self.table["masked_actions"]) if np.isfinite(m) and m > 0]
+        return [a for a, m in zip(self.table["algo"], self.table["masked"]) if m]
 
 
 @dataclass

@@ -92,6 +92,7 @@ class Plots:
 
     # -- the paper's figure 5
     def returns_boxplot(self, block: BlockResult) -> Figure:
+        """Episode returns per policy as boxplots (the paper's figure 5)."""
         counts = block.episodes.groupby("algo").size()
 
         def draw(ax) -> None:
@@ -109,6 +110,7 @@ class Plots:
 
     # -- the paper's figure 6
     def terms_bars(self, block: BlockResult) -> Figure:
+        """The loss and cost terms per policy with 95% intervals (the paper's figure 6)."""
         terms = {"loss_term": "loss (α · prediction loss)", "cost_term": "cost (β · query cost)"}
         estimates = {
             term: [self._mean_ci(block.episodes[block.episodes["algo"] == a], term, "terms", block.label, a)
@@ -137,6 +139,7 @@ class Plots:
                        self._render(draw, 7.0, self._height(len(block.order))))
 
     def score_by_budget(self, block: BlockResult) -> Figure:
+        """Mean normalised score per budget fraction, one line per policy."""
         fracs = sorted(block.episodes["budget_frac"].unique())
         curves = {}
         for algo in block.order:
@@ -160,6 +163,7 @@ class Plots:
                        "fraction, with 95% bootstrap bands.", self._render(draw, 7.5, 3.8))
 
     def pareto(self, block: BlockResult) -> Figure:
+        """Mean accuracy against mean query cost, with the Pareto front of the non-oracle policies."""
         table = block.table.assign(cost=-block.table["cost_term"])
         # The oracle sees the future, so the front that matters is the one the others span.
         achievable = table[table["algo"] != "oracle"].reset_index(drop=True)
@@ -186,6 +190,7 @@ class Plots:
                        self._render(draw, 7.5, 4.0))
 
     def profile(self, block: BlockResult) -> Figure:
+        """The performance profile of episode scores per policy, with bands over runs."""
         taus = _profile_taus(block.episodes["score"])
         profiles = stats.performance_profiles(
             block.episodes, taus, by="algo", stratum="block", run="run_id", value="score", reps=self.reps,
@@ -209,6 +214,7 @@ class Plots:
                        self._render(draw, 7.5, 3.8))
 
     def learning_curves(self, block: BlockResult) -> Figure:
+        """Every learner of the block on one frames axis: mean over seeds with a band."""
         algos = [a for a in block.order if a in block.curves]
 
         def draw(ax) -> None:
@@ -232,6 +238,7 @@ class Plots:
 
     # -- link scenarios
     def cloud_delays(self, block: BlockResult) -> Figure:
+        """Per-episode mean cloud-answer delays per policy (link scenarios)."""
         links = block.links
         order = [a for a in block.order if a in set(links.delays["algo"])]
         unit = "seconds" if links.delay_unit == "s" else "time steps"
@@ -250,6 +257,7 @@ class Plots:
                       "answer are left out.", self._render(draw, 7.0, self._height(max(1, len(order)))))
 
     def capacity_sweep(self, sweep: CapacitySweep) -> Figure:
+        """IQM score per policy against link capacity, one point per link setting."""
         settings = sweep.settings
         numeric = bool(settings["capacity"].notna().all()) and settings["capacity"].nunique() > 1
         configs = sorted(set(settings["env_config"]), key=lambda c: (
