@@ -113,49 +113,46 @@ def _grid_arguments(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _print_summary(console, result, requested: set[str]) -> None:
+    """The summary of a run: one table per block (env, env options, protocol), never pooled."""
     from rich.table import Table
 
-    from .scores import summary_table
+    from .results import read_run
+    from .scores import block_label, summary_table
 
     if result.episodes.empty:
         console.print("no summary: no cell finished")
         return
+    runs = {}
+    for outcome in result.outcomes:
+        run = read_run(outcome.run_dir)
+        if run is not None and run.get("status") == "ok":
+            runs[outcome.cell.run_id] = run
     try:
-        table = summary_table(result.episodes)
+        table = summary_table(result.episodes, runs)
     except ValueError as exc:
         console.print(f"no summary: {exc}")
         return
-    budgets = _training_budgets(result)
-    keys = [k for k in ("env_id", "env_config", "protocol") if k in table.columns]
-    for key, rows in table.groupby(keys, sort=False):
-        key = key if isinstance(key, tuple) else (key,)
-        title = " ".join(str(k) for k in key if k)
+    for (env_id, env_config, protocol), rows in table.groupby(["env_id", "env_config", "protocol"], sort=False):
+        title = block_label(env_id, env_config, protocol)
         view = Table(title=f"{title}  (score: 0 = all-robot, 1 = hindsight oracle, paired per episode)")
-        names = ["policy", "seeds", "episodes", "mean return", "median return", "score", "cloud queries/ep", "accuracy"]
-        if budgets:
+        learned = bool(rows["learned"].any())
+        names = ["policy", "seeds", "episodes", "mean return", "score", "IQM [95% CI]", "cloud queries/ep", "accuracy"]
+        if learned:
             names.append("training")
         for name in names:
-            view.add_column(name, justify="left" if name in ("policy", "training") else "right")
+            view.add_column(name, justify="left" if name in ("policy", "training") else "right", no_wrap=True)
         for row in rows.itertuples(index=False):
             label = row.algo if row.algo in requested else f"{row.algo} (reference)"
-            masked = getattr(row, "masked_actions", 0) or 0
-            if masked > 0:
-                label += f" [{masked:.1f} masked actions/ep]"
-            cells = [
-                label,
-                str(row.seeds),
-                str(row.episodes),
-                f"{row.mean_return:.1f}",
-                f"{row.median_return:.1f}",
-                f"{row.score:.3f}",
-                f"{row.cloud_queries:.1f}",
-                f"{row.accuracy:.3f}",
-            ]
-            if budgets:
-                cells.append(budgets.get((row.env_id, row.algo), ""))
+            if row.masked:
+                label += f" [masked actions: {row.masked_actions:.1f}/ep]"
+            iqm = f"{row.iqm:.3f}" + (f" [{row.iqm_low:.3f}, {row.iqm_high:.3f}]" if row.runs > 1 else "")
+            cells = [label, str(row.seeds), str(row.episodes), f"{row.mean_return:.1f}",
+                     f"{row.score:.3f}", iqm, f"{row.cloud_queries:.1f}", f"{row.accuracy:.3f}"]
+            if learned:
+                cells.append(_training_text(row) if row.learned else "")
             view.add_row(*cells)
         console.print(view)
-        flagged = [r.algo for r in rows.itertuples(index=False) if (getattr(r, "masked_actions", 0) or 0) > 0]
+        flagged = [r.algo for r in rows.itertuples(index=False) if r.masked]
         if flagged:
             console.print(
                 f"  {', '.join(flagged)} took masked actions (executed as docs/dynamics.md defines; "
@@ -163,24 +160,13 @@ def _print_summary(console, result, requested: set[str]) -> None:
             )
 
 
-def _training_budgets(result) -> dict[tuple[str, str], str]:
-    """``{(env, algo): "250,000 frames (quick)"}`` for the learned cells of a run."""
-    from .results import read_run
-
-    out: dict[tuple[str, str], set[str]] = {}
-    for outcome in result.outcomes:
-        if outcome.status not in ("ok", "skipped"):
-            continue
-        run = read_run(outcome.run_dir) or {}
-        train = run.get("train")
-        if not isinstance(train, dict):
-            continue
-        budget = run.get("train_budget") or {}
-        text = f"{int(train.get('frames', 0)):,} frames ({budget.get('name', 'unknown')} budget)"
-        if train.get("time_limit_hit"):
-            text += ", stopped by the time limit"
-        out.setdefault((outcome.cell.env_id, outcome.cell.algo), set()).add(text)
-    return {k: "; ".join(sorted(v)) for k, v in out.items()}
+def _training_text(row) -> str:
+    """``250,000 frames (quick budget)``, and whether the time limit stopped training."""
+    frames = f"{row.train_frames:,.0f} frames" if row.train_frames == row.train_frames else "frames unknown"
+    text = f"{frames} ({row.train_budget} budget)"
+    if row.time_limit_known and row.time_limit_hit:
+        text += f", time limit stopped {int(row.time_limit_hit)} of {int(row.time_limit_known)} run(s)"
+    return text
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -191,7 +177,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .registry import algo_registry, env_registry
 
     # Logs and CI have no terminal width; a fixed one keeps the table readable there.
-    console = Console(width=None if sys.stdout.isatty() else 120)
+    console = Console(width=None if sys.stdout.isatty() else 160)
     kwargs = _grid_arguments(args)
     plan = api.plan(args.grid, yes=args.yes, executor=args.executor, address=args.address, **kwargs)
     requested = set(plan.requested)
@@ -246,6 +232,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         result = api.execute(plan, resume=not args.no_resume, progress=progress_bars, on_done=on_done)
     console.print(f"finished in {time.perf_counter() - started:.1f} s; results in {plan.out}/")
     _print_summary(console, result, requested)
+    kept = [o for o in result.outcomes if o.kept_previous]
+    for outcome in kept:
+        console.print(f"  note: {outcome.cell.run_id} failed this time; its previous result is kept and shown")
     if result.failed:
         console.print(f"{len(result.failed)} cell(s) failed; the others are kept (rerun to retry the failed ones)")
         return 1
@@ -322,8 +311,6 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
     from .report import write_report
 
-    if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
-        raise BadInput(f"--out {args.out} exists and is not a directory")
     # The command as the user could retype it, for the report's provenance block.
     command = ["offbench", "report", args.results_dir]
     command += ["--out", args.out] if args.out else []

@@ -459,6 +459,7 @@ def _run_cell(cell: Cell, out_dir: Path, *, resume: bool, progress: bool, finger
         timings["eval_s"] = time.perf_counter() - tic
         atomic_write_parquet(staging / EPISODES_FILE, episodes)
         record["episodes_sha256"] = file_sha256(staging / EPISODES_FILE)
+        record["episodes"] = len(episodes)
         record["env"] = ctx.env.describe() if hasattr(ctx.env, "describe") else {}
         record["policy"] = _policy_notes(policy)
         record["status"] = "ok"

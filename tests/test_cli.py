@@ -60,7 +60,7 @@ def test_run_grid_file(tmp_path):
         (["run", "--budget-fracs", "0.5,1.5"], "budget fraction 1.5 is outside (0, 1]"),
         (["run", "--seeds", "a,b"], "--seeds must be a comma-separated list of ints"),
         (["run", "missing.toml"], "grid file not found"),
-        (["run", "--env-opt", "reward=paper-txt"], "unknown reward preset 'paper-txt'"),
+        (["run", "--env-opt", "reward=paper-txt"], "got 'paper-txt'; did you mean paper-text"),
         (["traces", "export", "Faces-v9", "--out", "x.parquet"], "did you mean Faces-v0"),
     ],
 )

@@ -53,7 +53,7 @@ CASES = [
     ("reward-table", ["run", "--env", "Faces-v0", "--algo", "all-robot", "--env-opt", "reward={a=1}"], "'reward' must be one of"),
     ("traces-placeholder", ["run", "--env", "Faces-v0", "--algo", "all-robot", "--env-opt", "traces=t_{name}.parquet"], "has the placeholder {name}"),
     ("traces-attr", ["run", "--env", "Faces-v0", "--algo", "all-robot", "--env-opt", "traces={split.__class__}.parquet"], "has the placeholder {split.__class__}"),
-    ("report-out-file", ["report", "{tmp}/results", "--out", "{tmp}/a_file"], "is not a directory"),
+    ("report-out-file", ["report", "{tmp}/results", "--out", "{tmp}/a_file"], "is an existing file"),
     ("report-missing", ["report", "{tmp}/no_results"], "not found"),
     ("export-out-dir", ["traces", "export", "Faces-v0", "--out", "{tmp}"], "is a directory"),
     ("evaluate-missing", ["evaluate", "{tmp}/no_run"], "is not a run directory"),

@@ -70,6 +70,11 @@ def _copy(results: Path, tmp_path: Path, keep=lambda name: True) -> Path:
     return out
 
 
+def _plain(text: str) -> str:
+    """``text`` without the TINY protocol in block titles (every block of the main fixture has it)."""
+    return text.replace(f", protocol {TINY.label}", "")
+
+
 def _sections(markdown: str) -> dict[str, list[dict[str, str]]]:
     """The first table under each heading, as rows of ``{column: cell}``."""
     tables: dict[str, list[dict[str, str]]] = {}
@@ -84,7 +89,8 @@ def _sections(markdown: str) -> dict[str, list[dict[str, str]]]:
     for line in markdown.splitlines() + [""]:
         if line.startswith("#"):
             flush()
-            heading, lines = line.lstrip("#").strip(), []
+            # Blocks of a non-default protocol carry it in their title; the main fixture's is TINY.
+            heading, lines = _plain(line.lstrip("#").strip()), []
         elif line.startswith("|"):
             lines.append(line)
         elif lines:
@@ -222,7 +228,7 @@ def test_report_holds_every_env_policy_and_figure(report):
     assert "masked actions/ep" not in tables["Faces-v0"][0] and "stopped by time limit" not in tables["Faces-v0"][0]
     # The page says which blocks it holds.
     assert "This page holds 2 blocks" in markdown
-    assert "- Faces-v0: 4 policies, 6 runs, 16 episodes per run" in markdown
+    assert "- Faces-v0: 4 policies, 6 runs, 16 episodes per run" in _plain(markdown)
     assert sum(p.stat().st_size for p in report.iterdir()) < 2_000_000
 
 
@@ -288,12 +294,12 @@ def test_provenance_says_how_it_was_made(results, report):
     assert f"command: `offbench report {results} --out {report}`" in provenance
     assert f"offbench {__version__}" in provenance and "git commit" in provenance
     assert f"torch {run['versions']['torch']}" in provenance and f"torchrl {run['versions']['torchrl']}" in provenance
-    assert "Faces-v0: evaluation protocol: 4 test traces x budget fractions {0.2, 1.0} x 2 trials = 16 episodes per run" in provenance
+    assert "Faces-v0: evaluation protocol: 4 test traces x budget fractions {0.2, 1.0} x 2 trials = 16 episodes per run" in _plain(provenance)
     assert "2 seed(s): 0, 1" in provenance and "12 finished runs in the tables (2 blocks, 4 policies" in provenance
     assert f"{len(load_episodes(results)[0])} episodes" in provenance
     assert "stratified bootstrap (scipy.stats.bootstrap" in provenance and f"{REPS} resamples, seed 0" in provenance
     # all-robot and the oracle ran once: the report warns.
-    assert "**Warning:** Faces-v0: oracle, all-robot ran with a single seed" in provenance
+    assert "**Warning:** Faces-v0: oracle, all-robot ran with a single seed" in _plain(provenance)
 
 
 class _Page(HTMLParser):
@@ -509,7 +515,7 @@ def _fails(args: list[str], capsys, *needles: str) -> None:
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("offbench: error:"), err
     for needle in needles:
-        assert needle in err[0], err[0]
+        assert needle in _plain(err[0]), err[0]
 
 
 def test_missing_and_empty_directories(tmp_path, capsys):

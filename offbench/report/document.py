@@ -68,7 +68,8 @@ def _time_limit_cell(row: Any) -> str:
 def leaderboard_table(block: BlockResult) -> Table:
     """The block's policies, best IQM first, as a table."""
     table = block.table
-    masked = bool(table["masked_actions"].notna().any())
+    # Shown only when some policy took a masked action (zeros everywhere would be noise).
+    masked = bool(table["masked"].any())
     learned = bool(table["learned"].any())
     columns = ["policy", "runs", "seeds", "episodes", "IQM score [95% CI]", "mean score [95% CI]",
                "median return", "mean return", "mean loss term", "mean cost term", "cloud queries/ep", "accuracy"]
