@@ -227,12 +227,13 @@ def test_a_users_bank_replays_with_its_splits(tmp_path):
     assert test.network.bytes_per_query > 1000
     check_env_specs(test)
     # A plain traces file without a split record replays for test, with a warning for the others.
-    plain = TraceBank.from_parquet(path).subset([0, 1])
-    plain = TraceBank(**{**{f: getattr(plain, f) for f in ("label", "robot_pred", "robot_conf", "cloud_pred",
-                                                           "cloud_conf", "features", "feature_names", "num_classes")}})
+    first = TraceBank.from_parquet(path)
+    plain = TraceBank(**{f: getattr(first, f)[:2] for f in ("label", "robot_pred", "robot_conf", "cloud_pred",
+                                                           "cloud_conf", "features")},
+                      feature_names=first.feature_names, num_classes=first.num_classes)
     plain_path = plain.to_parquet(tmp_path / "plain.parquet")
     assert offbench.make_env("Video-v0", traces=str(plain_path)).bank.num_traces == 2
-    with pytest.warns(UserWarning, match="no split assignment"):
+    with pytest.warns(UserWarning, match="no '\\{split\\}' placeholder"):
         offbench.make_env("Video-v0", traces=str(plain_path), split="val")
 
 

@@ -20,7 +20,7 @@ This is the cheap, pure half of a build (numpy and pandas only): it takes the fr
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -39,6 +39,7 @@ __all__ = [
     "frame_splits",
     "assemble_bank",
     "split_rows",
+    "select_traces",
     "step_payload_bytes",
     "bank_statistics",
 ]
@@ -337,6 +338,17 @@ def split_rows(bank: TraceBank, split: str) -> torch.Tensor:
     if missing:
         raise ValueError(f"the {split!r} split names trace ids the bank lacks, e.g. {missing[0]}")
     return torch.tensor([position[int(t)] for t in ids], dtype=torch.int64)
+
+
+def select_traces(bank: TraceBank, rows: torch.Tensor) -> TraceBank:
+    """The bank restricted to ``rows`` (trace ids and provenance are kept)."""
+    rows = torch.as_tensor(rows, dtype=torch.int64)
+    tensors = {
+        name: getattr(bank, name)[rows]
+        for name in ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features", "trace_ids")
+    }
+    embedding = None if bank.embedding is None else bank.embedding[rows]
+    return replace(bank, embedding=embedding, provenance=dict(bank.provenance), **tensors)
 
 
 def step_payload_bytes(bank: TraceBank) -> torch.Tensor:

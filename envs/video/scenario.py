@@ -10,7 +10,6 @@ a ``{split}`` placeholder in its path.
 
 from __future__ import annotations
 
-import warnings
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
@@ -23,8 +22,8 @@ from ...registry import EnvEntry
 from ..network import FixedBudget
 from ..offload import DEFAULT_BUDGET_FRACS, OffloadEnv
 from ..rewards import LOSSES, REWARD_PRESETS, reward_preset
-from ..traces import TraceBank
-from .bank import split_rows, step_payload_bytes
+from ..traces import SPLIT_PLACEHOLDER, TraceBank, check_trace_path, load_split_traces
+from .bank import select_traces, split_rows, step_payload_bytes
 
 __all__ = ["make_video", "load_bank", "default_bank_path", "VIDEO_OPTIONS", "VIDEO_V0", "ENV_ID"]
 
@@ -58,19 +57,13 @@ def load_bank(path: str | Path | None = None) -> TraceBank:
 
 
 def _split_bank(traces: str | None, split: str) -> TraceBank:
-    if traces is not None and "{split}" in traces:
-        return load_bank(traces.format(split=split))
+    if traces is not None and SPLIT_PLACEHOLDER in check_trace_path(traces):
+        return load_split_traces(traces, split)
     bank = load_bank(traces)
     if isinstance(bank.provenance.get("splits"), dict):
-        return bank.subset(split_rows(bank, split))
-    if split != "test":
-        warnings.warn(
-            f"traces={traces!r} records no split assignment and has no '{{split}}' placeholder, so "
-            f"the {split} split replays the test traces; build it with `offbench traces build-video` "
-            "or give one file per split (e.g. traces_{split}.parquet)",
-            stacklevel=3,
-        )
-    return bank
+        return select_traces(bank, split_rows(bank, split))
+    # A plain traces file: the test split replays it, the others too but with a warning.
+    return load_split_traces(str(traces), split)
 
 
 def _payload_per_query(bank: TraceBank) -> float:
@@ -129,12 +122,6 @@ def make_video(
     )
 
 
-def _check_traces_path(value: str) -> str:
-    if "{" in value.replace("{split}", ""):
-        raise ValueError(f"the only placeholder a traces path may hold is {{split}}, got {value!r}")
-    return value
-
-
 #: The options of ``Video-v0`` (``--env-opt KEY=VALUE``).
 VIDEO_OPTIONS: dict[str, Option] = {
     "reward": Option("str", default="paper-code", choices=tuple(REWARD_PRESETS), doc="reward preset"),
@@ -147,7 +134,7 @@ VIDEO_OPTIONS: dict[str, Option] = {
         doc="budget fractions training resets sample from",
     ),
     "traces": Option(
-        "path", default=None, nullable=True, validator=_check_traces_path,
+        "path", default=None, nullable=True, validator=check_trace_path,
         doc="a trace bank to replay instead of the shipped one ({split} selects one file per split)",
     ),
     "privileged": Option("bool", default=False, doc="emit the episode identity for the oracle"),
