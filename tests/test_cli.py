@@ -122,3 +122,14 @@ def test_traces_export_holds_everything_to_recompute_returns(tmp_path):
     replay, _ = load_episodes(out2)
     replay = replay[replay.algo == "all-robot"].sort_values("episode")["return"].to_numpy()
     np.testing.assert_allclose(replay, episodes[episodes.algo == "all-robot"].sort_values("episode")["return"].to_numpy())
+
+
+def test_link_example_traces_are_written_in_mahimahi_format(tmp_path):
+    from offbench.envs.links.mahimahi import read_mahimahi
+
+    assert main(["traces", "link-examples", "--out", str(tmp_path), "--seconds", "2"]) == 0
+    files = sorted(tmp_path.glob("*.mahi"))
+    assert files
+    for path in files:
+        times = read_mahimahi(path)
+        assert times.numel() > 0 and bool((times[1:] >= times[:-1]).all()) and int(times[-1]) <= 2000
