@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -18,9 +19,12 @@ EXAMPLES = [ROOT / "examples" / "cloud-on-change", ROOT / "examples" / "faces-ha
 def site(tmp_path_factory):
     """A directory the two examples are pip-installed into (not the test environment itself)."""
     target = tmp_path_factory.mktemp("site")
+    # Build from copies: pip writes build/ and egg-info directories into a source tree.
+    sources = tmp_path_factory.mktemp("sources")
+    copies = [shutil.copytree(example, sources / example.name) for example in EXAMPLES]
     done = subprocess.run(
         [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
-         "--target", str(target), *map(str, EXAMPLES)],
+         "--target", str(target), *map(str, copies)],
         capture_output=True, text=True, timeout=600,
     )
     assert done.returncode == 0, done.stderr[-2000:]
