@@ -51,12 +51,7 @@ class OraclePolicy(TensorDictModuleBase):
         shape = (env.bank.num_traces, horizon + 1)
         # Plans as int8 (actions -1..3) per (row, budget), filled as episodes arrive.
         self._plans = torch.full((*shape, length), -1, dtype=torch.int8)
-        self._values = torch.full(shape, float("nan"), dtype=torch.float64)
         self._solved = torch.zeros(shape, dtype=torch.bool)
-
-    def optimal_return(self, row: int, budget: int) -> float:
-        """The optimal return of a solved (row, budget) episode (NaN if not solved yet)."""
-        return float(self._values[row, budget])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         priv = tensordict.get(PRIVILEGED)
@@ -92,7 +87,6 @@ class OraclePolicy(TensorDictModuleBase):
             initial_cloud_label=self.initial_cloud_label,
         )
         self._plans[r, b] = solution.actions.to(torch.int8)
-        self._values[r, b] = solution.value
         self._solved[r, b] = True
 
 

@@ -26,7 +26,12 @@ Per time step the oracle picks one *macro option* and emits its canonical action
   cloud cache). It is emitted as ``2`` (if the robot is queried), then ``3`` (if the cloud is),
   then ``o``, so no emitted action relies on a conversion rule. The order of the two queries
   within a step does not change any cache, cost or budget, so these eight options reach every
-  outcome a sequence of raw actions can.
+  outcome a sequence of valid raw actions can.
+
+The oracle optimises over exactly the actions every policy may take (the env's ``action_mask``):
+an option that outputs a cache must output a filled one (paper: options ``0`` / ``1`` need a filled
+robot / cloud cache; staged: the output cache must be filled once this step's queries are done),
+and no option relies on a conversion rule.
 
 Tie-breaking: an option is *tied* with the best when its value is within a tolerance of
 ``1e-13 * T * (1 + alpha * max loss + beta * sum(costs))`` of it, with the largest loss of that
@@ -48,6 +53,7 @@ from dataclasses import dataclass
 import torch
 
 from ..envs.rewards import LOSSES, NO_PREDICTION, RewardModel
+from ..threads import torch_threads
 
 __all__ = ["OracleSolution", "solve_oracle", "PROTOCOLS"]
 
@@ -62,12 +68,6 @@ _MAX_CHUNK_STATES = 1 << 26
 _TABLE_BLOCK = 256
 
 _TIE_RTOL = 1e-13
-
-# Intra-op threads of the solve. The DP is a few thousand memory-bound elementwise ops; with two
-# threads on two cores it ran 0.14 s (zero-one) / 0.38 s (cross-entropy) for 2,000 episodes on
-# an idle machine but 6-16 s as soon as another process took a core (every parallel op waits for
-# a descheduled thread), while one thread ran 0.2 s / 0.75 s either way.
-_NUM_THREADS = 1
 
 
 @dataclass
@@ -119,8 +119,9 @@ def _value_table(
     """Merge the answers one cache can hold into slots of equal loss vectors.
 
     Candidates are, in order: the empty cache, optionally ``(label[0], 1.0)`` held from reset,
-    then the query answers of steps ``0..T-1``. Two candidates share a slot when their losses at
-    every step of the episode are bitwise equal, which makes them interchangeable for the return.
+    then the query answers of steps ``0..T-1``. Two filled candidates share a slot when their
+    losses at every step of the episode are bitwise equal, which makes them interchangeable for the
+    return; the empty cache is always slot 0, alone (it may not be reused).
 
     Args:
         label: ``[U, T]`` labels.
@@ -160,9 +161,14 @@ def _value_table(
     ).to(torch.float64)
 
     # Exact grouping of equal loss vectors within each trace: unique rows of (trace, losses).
+    # The empty cache never shares a slot: its losses may equal a filled cache's (a label that never
+    # occurs), but only a filled cache may be reused (the action mask forbids reusing an empty one).
+    is_empty = torch.zeros((num, n_cand, 1), dtype=torch.float64, device=device)
+    is_empty[:, 0] = 1.0
     flat = torch.cat(
         [
             torch.arange(num, dtype=torch.float64, device=device).repeat_interleave(n_cand)[:, None],
+            is_empty.reshape(num * n_cand, 1),
             loss.reshape(num * n_cand, steps),
         ],
         dim=1,
@@ -294,9 +300,12 @@ def _backward(
     f64 = torch.float64
     alpha, beta = float(reward.alpha), float(reward.beta)
     c0, c1, c2, c3 = (beta * float(c) for c in reward.costs)
-    # Reward of outputting each slot by a reuse action (loss and the reuse action's cost).
+    # Reward of outputting each slot by a reuse action (loss and the reuse action's cost). Reusing
+    # the empty cache (slot 0) is masked for every policy, so it is no option of the oracle either.
     out_r = -alpha * robot.loss - c0
     out_c = -alpha * cloud.loss - c1
+    out_r[:, :, 0] = float("-inf")
+    out_c[:, :, 0] = float("-inf")
     r_avail = [int(x) for x in robot.avail.max(dim=0).values]
     c_avail = [int(x) for x in cloud.avail.max(dim=0).values]
     u_idx = torch.arange(num, device=device)
@@ -524,15 +533,11 @@ def solve_oracle(
             actions=torch.full((num, width), -1, dtype=torch.int64, device=device),
         )
     budget = budget.clamp(max=steps)
-    previous_threads = torch.get_num_threads()
-    if previous_threads != _NUM_THREADS:
-        torch.set_num_threads(_NUM_THREADS)
-    try:
+    # The DP is a few thousand memory-bound elementwise ops: one thread is fastest, and a second
+    # one makes every op wait for a descheduled thread whenever the other core is busy.
+    with torch_threads(1):
         trace_fields = (label, robot_pred, robot_conf, cloud_pred, cloud_conf)
         return _solve(*trace_fields, budget, reward, num_classes, staged, initial_cloud_label)
-    finally:
-        if previous_threads != _NUM_THREADS:
-            torch.set_num_threads(previous_threads)
 
 
 def _solve(

@@ -1,7 +1,8 @@
 """The hindsight oracle against an independent reference simulator of docs/dynamics.md.
 
 The reference simulator plays one episode one raw action at a time, conversion rules included,
-and a brute force over every raw action sequence gives the true optimum of short episodes.
+and says which actions the mask allows; a brute force over every valid raw action sequence gives
+the true optimum of short episodes (the optimum over the action space every policy has).
 """
 
 from __future__ import annotations
@@ -81,6 +82,13 @@ class Reference:
     def done(self, state: State) -> bool:
         return state.t >= self.horizon
 
+    def valid(self, state: State) -> tuple[bool, bool, bool, bool]:
+        """The action mask of docs/dynamics.md: what a policy may choose in ``state``."""
+        staged = self.protocol == "staged"
+        robot_free = not (staged and state.robot_queried)
+        cloud_free = state.budget_left > 0 and not (staged and state.cloud_queried)
+        return (state.robot is not None, state.cloud is not None, robot_free, cloud_free)
+
     def _output(self, cache: tuple[int, float] | None, t: int) -> float:
         pred, conf = cache if cache is not None else (NO_PREDICTION, 0.0)
         return _loss(self.reward.loss, pred, conf, self.trace.label[t], self.num_classes)
@@ -134,17 +142,21 @@ class Reference:
         return 2 * (int(state.robot_queried) + 2 * int(state.cloud_queried)) + executed
 
     def all_plans(self, state: State | None = None) -> list[tuple[float, tuple[int, ...]]]:
-        """Brute force: return and per-step options of every raw action sequence from ``state``."""
+        """Brute force: return and per-step options of every valid action sequence from ``state``."""
         state = self.reset() if state is None else state
         if self.done(state):
             return [(0.0, ())]
         plans = []
-        for action in range(4):
+        for action in self.valid_actions(state):
             nxt, rew, executed = self.step(state, action)
             opt = self.option(state, executed)
             head = () if opt is None else (opt,)
             plans += [(rew + ret, head + opts) for ret, opts in self.all_plans(nxt)]
         return plans
+
+    def valid_actions(self, state: State) -> list[int]:
+        """The actions the mask allows in ``state``."""
+        return [a for a, ok in enumerate(self.valid(state)) if ok]
 
     def optimum(self) -> float:
         """Exact optimum by memoised search over the simulator's own states (longer episodes)."""
@@ -154,7 +166,7 @@ class Reference:
             if self.done(state):
                 return 0.0
             values = []
-            for action in range(4):
+            for action in self.valid_actions(state):
                 nxt, rew, _ = self.step(state, action)
                 values.append(rew + best(nxt))
             return max(values)
@@ -162,11 +174,15 @@ class Reference:
         return best(self.reset())
 
     def replay(self, actions: list[int]) -> tuple[float, bool, tuple[int, ...]]:
-        """Return of a plan (``-1`` padding ignored), whether every action ran as given, options."""
+        """Return of a plan (``-1`` padding ignored), whether every action ran as given, options.
+
+        Every action of the plan must be valid (the mask allows it) when it is taken.
+        """
         state, total, as_given, options = self.reset(), 0.0, True, ()
         plan = [a for a in actions if a >= 0]
         for action in plan:
             assert not self.done(state), "plan is longer than the episode"
+            assert self.valid(state)[action], f"the plan takes the masked action {action} in {state}"
             nxt, rew, executed = self.step(state, action)
             opt = self.option(state, executed)
             options += () if opt is None else (opt,)

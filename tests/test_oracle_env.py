@@ -18,19 +18,43 @@ from offbench.evaluation import EvalProtocol, evaluate_policy
 from offbench.registry import BuildContext, algo_registry
 
 
-def _brute_force_returns(env: OffloadEnv, row: int, budget: int, sequences: torch.Tensor) -> torch.Tensor:
-    """Play every action sequence (one per env slot) on the same episode; return each return."""
+def _play_sequences(
+    env: OffloadEnv, row: int, budget: int, sequences: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Play action sequences (one per env slot) on the same episode through the real env.
+
+    Returns:
+        Each sequence's return and whether every action it took was allowed by the
+        ``action_mask`` the env showed at that decision (actions after the episode ends are
+        ignored).
+    """
     n, length = sequences.shape
     env.set_schedule(torch.full((n,), row), torch.full((n,), budget))
-    env.reset()
+    td = env.reset()
     total = torch.zeros(n, dtype=torch.float64)
     alive = torch.ones(n, dtype=torch.bool)
+    valid = torch.ones(n, dtype=torch.bool)
     for k in range(length):
-        out = env.step(TensorDict({"action": sequences[:, k]}, batch_size=[n]))["next"]
-        total += torch.where(alive, out["reward"].squeeze(-1).double(), 0.0)
-        alive &= ~out["done"].squeeze(-1)
+        allowed = td["action_mask"].gather(1, sequences[:, k : k + 1]).squeeze(1)
+        valid &= allowed | ~alive
+        td = env.step(TensorDict({"action": sequences[:, k]}, batch_size=[n]))["next"]
+        total += torch.where(alive, td["reward"].squeeze(-1).double(), 0.0)
+        alive &= ~td["done"].squeeze(-1)
     assert not alive.any(), "every sequence must finish its episode"
-    return total
+    return total, valid
+
+
+def _all_sequences(length: int) -> torch.Tensor:
+    return torch.tensor(list(itertools.product(range(4), repeat=length)), dtype=torch.int64)
+
+
+def _solve_row(bank, row: int, budget: int, reward: RewardModel, protocol: str):
+    rows = slice(row, row + 1)
+    return solve_oracle(
+        bank.label[rows], bank.robot_pred[rows], bank.robot_conf[rows], bank.cloud_pred[rows],
+        bank.cloud_conf[rows], torch.tensor([budget]), reward=reward, num_classes=bank.num_classes,
+        protocol=protocol,
+    )
 
 
 @pytest.mark.parametrize("protocol,horizon", [("paper", 5), ("staged", 2)])
@@ -47,23 +71,80 @@ def _brute_force_returns(env: OffloadEnv, row: int, budget: int, sequences: torc
 def test_dp_matches_brute_force_through_env(protocol, horizon, reward):
     bank = synthetic_bank(num_traces=3, horizon=horizon, num_classes=3, seed=7, robot_accuracy=0.5)
     length = horizon * (3 if protocol == "staged" else 1)
-    sequences = torch.tensor(list(itertools.product(range(4), repeat=length)), dtype=torch.int64)
+    sequences = _all_sequences(length)
     env = OffloadEnv(bank, num_envs=sequences.shape[0], protocol=protocol, reward=reward)
     for row in range(bank.num_traces):
         for budget in sorted({0, 1, horizon}):
-            returns = _brute_force_returns(env, row, budget, sequences)
-            solution = solve_oracle(
-                bank.label[row : row + 1], bank.robot_pred[row : row + 1], bank.robot_conf[row : row + 1],
-                bank.cloud_pred[row : row + 1], bank.cloud_conf[row : row + 1], torch.tensor([budget]),
-                reward=reward, num_classes=bank.num_classes, protocol=protocol,
-            )
-            assert solution.value.item() == pytest.approx(returns.max().item(), abs=1e-4)
-            # The plan itself, replayed in the env, earns the optimum.
+            returns, valid = _play_sequences(env, row, budget, sequences)
+            solution = _solve_row(bank, row, budget, reward, protocol)
+            # The optimum over the valid sequences: the action space every policy has.
+            assert solution.value.item() == pytest.approx(returns[valid].max().item(), abs=1e-4)
+            # The plan itself, replayed in the env, takes only valid actions and earns the optimum.
             plan = solution.actions[0]
             plan = plan[plan >= 0]
             padded = torch.cat([plan, torch.zeros(length - plan.numel(), dtype=torch.int64)])
-            replay = _brute_force_returns(env, row, budget, padded.expand(sequences.shape[0], -1).contiguous())
-            assert replay[0].item() == pytest.approx(solution.value.item(), abs=1e-4)
+            replay, replay_valid = _play_sequences(env, row, budget, padded.expand(sequences.shape[0], -1).contiguous())
+            assert replay_valid[0] and replay[0].item() == pytest.approx(solution.value.item(), abs=1e-4)
+
+
+@pytest.mark.parametrize(
+    "protocol,horizon,reward_name,budgets",
+    [
+        ("paper", 5, "paper-code", range(0, 6)),
+        ("paper", 5, "paper-text", range(0, 6)),
+        ("staged", 2, "paper-code", range(0, 3)),
+        ("staged", 2, "paper-text", range(0, 3)),
+    ],
+)
+def test_oracle_never_reuses_an_empty_cache(protocol, horizon, reward_name, budgets):
+    """Where reusing the empty cache at t = 0 beats every valid start, the oracle still may not.
+
+    The best over *all* raw sequences (masked actions executed by the conversion rules) is what
+    the oracle used to return; it lies strictly above the best valid sequence on some of these
+    episodes, and the oracle now equals the best valid one on every episode.
+    """
+    reward = reward_preset(reward_name)
+    bank = synthetic_bank(num_traces=6, horizon=horizon, num_classes=3, seed=11, robot_accuracy=0.4)
+    length = horizon * (3 if protocol == "staged" else 1)
+    sequences = _all_sequences(length)
+    env = OffloadEnv(bank, num_envs=sequences.shape[0], protocol=protocol, reward=reward)
+    gaps = []
+    for row in range(bank.num_traces):
+        for budget in budgets:
+            returns, valid = _play_sequences(env, row, budget, sequences)
+            best_valid, best_any = returns[valid].max().item(), returns.max().item()
+            value = _solve_row(bank, row, budget, reward, protocol).value.item()
+            assert value == pytest.approx(best_valid, abs=1e-4)  # the env sums float32 rewards
+            gaps.append(best_any - best_valid)
+    assert max(gaps) > 0.5, "these episodes must include ones where an invalid start pays"
+
+
+def test_oracle_plans_on_faces_take_no_masked_action():
+    """Faces test traces at budgets 0..5 and under paper-text: every plan step is allowed."""
+    for reward, budgets in (("paper-code", range(0, 6)), ("paper-text", (0, 8, 40))):
+        for env_id in ("Faces-v0", "Faces-Staged-v0"):
+            env = offbench.make_env(env_id, num_envs=20 * len(budgets), reward=reward, num_traces=20)
+            rows = torch.arange(20).repeat_interleave(len(budgets))
+            budget = torch.tensor(list(budgets)).repeat(20)
+            bank = env.bank
+            sol = solve_oracle(
+                bank.label[rows], bank.robot_pred[rows], bank.robot_conf[rows], bank.cloud_pred[rows],
+                bank.cloud_conf[rows], budget, reward=env.reward_model, num_classes=bank.num_classes,
+                protocol=env.protocol,
+            )
+            env.set_schedule(rows, budget)
+            td = env.reset()
+            total = torch.zeros(rows.numel(), dtype=torch.float64)
+            alive = torch.ones(rows.numel(), dtype=torch.bool)
+            for k in range(sol.actions.shape[1]):
+                action = sol.actions[:, k].clamp(min=0)
+                allowed = td["action_mask"].gather(1, action[:, None]).squeeze(1)
+                assert (allowed | ~alive).all(), (env_id, reward, k)
+                td = env.step(TensorDict({"action": action}, batch_size=env.batch_size))["next"]
+                total += torch.where(alive, td["reward"].squeeze(-1).double(), 0.0)
+                alive &= ~td["done"].squeeze(-1)
+            assert not alive.any()
+            assert torch.allclose(total, sol.value, atol=1e-3)
 
 
 @pytest.mark.parametrize("protocol", ["paper", "staged"])
