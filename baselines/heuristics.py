@@ -125,7 +125,8 @@ class AllCloudPolicy(HeuristicPolicy):
                 REUSE_CLOUD,
                 torch.where(robot_queried, REUSE_ROBOT, QUERY_ROBOT),
             )
-            hold = torch.where(cloud_queried, REUSE_CLOUD, hold)
+            # A delayed answer may not be in the cloud cache yet: then hold the robot's.
+            hold = torch.where(cloud_queried & mask[..., REUSE_CLOUD], REUSE_CLOUD, hold)
         return torch.where(due, QUERY_CLOUD, hold)
 
 
@@ -158,7 +159,8 @@ class ThresholdPolicy(HeuristicPolicy):
         robot_queried = self.col(obs, "robot_queried") > 0.5
         cloud_queried = self.col(obs, "cloud_queried") > 0.5
         action = torch.where(unsure & mask[..., QUERY_CLOUD], QUERY_CLOUD, REUSE_ROBOT)
-        action = torch.where(cloud_queried, REUSE_CLOUD, action)
+        # A delayed answer may not be in the cloud cache yet: then output the robot's.
+        action = torch.where(cloud_queried & mask[..., REUSE_CLOUD], REUSE_CLOUD, action)
         return torch.where(robot_queried, action, QUERY_ROBOT)
 
 
@@ -222,7 +224,8 @@ class BudgetAwarePolicy(HeuristicPolicy):
             cloud_queried = self.col(obs, "cloud_queried") > 0.5
             fallback = torch.where(same_robot | robot_queried, REUSE_ROBOT, QUERY_ROBOT)
             action = torch.where(ask, QUERY_CLOUD, fallback)
-            return torch.where(same_cloud | cloud_queried, REUSE_CLOUD, action)
+            # A delayed answer may not be in the cloud cache yet: then fall back as above.
+            return torch.where(same_cloud | (cloud_queried & mask[..., REUSE_CLOUD]), REUSE_CLOUD, action)
         fallback = torch.where(same_robot, REUSE_ROBOT, QUERY_ROBOT)
         action = torch.where(ask, QUERY_CLOUD, fallback)
         return torch.where(same_cloud, REUSE_CLOUD, action)

@@ -4,7 +4,8 @@
     python benchmarks/bench_speed.py --only env # one of: env, oracle, cli
 
 1. Faces env steps per second with a random policy at ``num_envs`` 4096, through TorchRL (target
-   >= 1,000,000; the published env does about 21,800 stepping only, 3,300 with resets).
+   >= 1,000,000; the published env does about 21,800 stepping only, 3,300 with resets), with the
+   paper's instant link and with a delayed link (delays of 1-5 steps, 2% losses).
 2. The exact oracle on the whole evaluation protocol (2,000 episodes, T = 80; target <= 10 s), both
    as the bare dynamic program and as a policy through the collector.
 3. The CLI: every baseline plus the oracle on Faces-v0, full protocol (target <= 60 s).
@@ -18,8 +19,19 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import torch
+
+# The delayed link of the benchmarks is the tests' random link (tests/toy_links.py).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+
+def delayed_link():
+    """The benchmarks' congested link: delays uniform in 1-5 steps, 2% losses (timeout 5 steps)."""
+    from toy_links import RandomLink
+
+    return RandomLink(low=1, high=5, p_loss=0.02, timeout=5)
 
 
 def _best_of(fn, repeats: int) -> float:
@@ -31,13 +43,21 @@ def _best_of(fn, repeats: int) -> float:
     return min(times)
 
 
-def bench_env(num_envs: int, steps: int, repeats: int) -> None:
+def bench_env(num_envs: int, steps: int, repeats: int, delayed: bool = True) -> None:
     import offbench
     from offbench.baselines.heuristics import RandomPolicy
+    from offbench.envs.offload import OffloadEnv
     from torchrl.collectors import Collector
 
+    cases = []
     for env_id in ("Faces-v0", "Faces-Staged-v0"):
         env = offbench.make_env(env_id, num_envs=num_envs, seed=0, split="train")
+        cases.append((env_id, env))
+        if delayed:
+            link = delayed_link()
+            slow = OffloadEnv(env.bank, num_envs=num_envs, protocol=env.protocol, link=link, seed=0)
+            cases.append((f"{env_id} + {link.name} link (delays 1-5, 2% lost)", slow))
+    for env_id, env in cases:
         policy = RandomPolicy(env, seed=0)
         env.rollout(env.horizon, policy, break_when_any_done=False)  # warm-up
         seconds = _best_of(lambda: env.rollout(steps, policy, break_when_any_done=False), repeats)

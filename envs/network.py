@@ -1,10 +1,18 @@
 """Network models: when the cloud can be asked, and when its answer arrives.
 
-A cloud query is a *request*. The network model accepts it or not and says after how many time
-steps the answer arrives (0 = at once, :data:`LOST` = never); the env fills the cloud cache when the
-answer arrives. The paper's model, :class:`FixedBudget`, accepts ``N_budget`` requests per episode
-and answers each at once. Congested links (a capacity process, a loss overlay, a FIFO queue, a fair
-share among robots) implement the same interface and return real delays.
+Two separate limits decide it, because money and bandwidth are different limits:
+
+* a **link** (:class:`Link`): a cloud query is a *request* that uploads the step's payload; the
+  link says at which step its answer enters the cloud cache, or that it never does
+  (:data:`LOST`), and from which step the robot may send its next request. The paper's link,
+  :class:`InstantLink`, answers every request at once. Congested links (a capacity process, a loss
+  overlay, a FIFO queue, a fair share among robots) implement the same interface.
+* a **budget model** (:class:`BudgetModel`): how many requests an episode may send. The paper's,
+  :class:`FixedBudget`, allows ``N_budget`` per episode. A budget sits on top of any link.
+
+A link's randomness does not depend on the robot's actions, so a link turns a per-episode key into
+a :class:`LinkPlan` that says, for a request sent at each step, what happens to it; the env reads
+the plan, and the hindsight oracle reads the same plan to stay exact.
 
 All state is batched over ``num_envs`` and kept as tensors; no Python loop over envs.
 """
@@ -17,10 +25,22 @@ from typing import Any
 
 import torch
 
-__all__ = ["NetworkModel", "FixedBudget", "LOST", "LinkPlan", "Link", "InstantLink"]
+__all__ = [
+    "LOST",
+    "LinkPlan",
+    "LinkPlanError",
+    "Link",
+    "InstantLink",
+    "BudgetModel",
+    "FixedBudget",
+]
 
-#: Delay value meaning "this answer never arrives".
+#: Arrival value meaning "this answer never arrives".
 LOST = -1
+
+
+class LinkPlanError(ValueError):
+    """A link plan that breaks the :class:`LinkPlan` contract (the message names the rule)."""
 
 
 @dataclass(frozen=True)
@@ -36,12 +56,17 @@ class LinkPlan:
         arrival: ``[E, T]`` int64. For a request sent at step ``t``: the step ``s >= t`` at whose
             decision its answer is in the cloud cache (``s == t``: at once, as with the paper's
             fixed budget), or :data:`LOST` (never). May exceed ``T - 1`` (arrives after the
-            episode).
-        free_at: ``[E, T]`` int64, ``>= t + 1``. The first step at which the robot may send its
-            next request: while a request is in flight (or until a lost one times out) the cloud
-            query is masked.
+            episode, so it is never used).
+        free_at: ``[E, T]`` int64, ``>= t + 1`` and ``>= arrival[t]`` for an answer that
+            arrives. The first step at which the robot may send its next request: while a request
+            is in flight (or until a lost one times out) the cloud query is masked, so at most one
+            request is ever in flight.
         extras: optional ``[E, T]`` per-step diagnostics for accounting and reports (for example
             ``"capacity_mbps"``).
+
+    Raises:
+        LinkPlanError: if the shapes differ, the values are not integers, or a step breaks one of
+            the rules above (the message names the rule and the first offending episode and step).
     """
 
     arrival: torch.Tensor
@@ -50,7 +75,45 @@ class LinkPlan:
 
     def __post_init__(self) -> None:
         if self.arrival.shape != self.free_at.shape or self.arrival.ndim != 2:
-            raise ValueError("arrival and free_at must both be [E, T]")
+            raise LinkPlanError("arrival and free_at must both be [E, T]")
+        for name in ("arrival", "free_at"):
+            value = getattr(self, name)
+            if value.is_floating_point() or value.is_complex() or value.dtype == torch.bool:
+                raise LinkPlanError(f"{name} must hold integer steps, got {value.dtype}")
+            if value.dtype != torch.int64:
+                object.__setattr__(self, name, value.to(torch.int64))
+        arrival, free_at = self.arrival, self.free_at
+        t = torch.arange(arrival.shape[1], dtype=torch.int64)
+        rules = (
+            (free_at < t + 1, "free_at[t] must be >= t + 1"),
+            ((arrival != LOST) & (arrival < t), f"arrival[t] must be >= t or LOST ({LOST})"),
+            ((arrival != LOST) & (arrival > free_at), "arrival[t] must be <= free_at[t] (one request in flight)"),
+        )
+        for bad, rule in rules:
+            if bool(bad.any()):
+                e, s = (int(v) for v in bad.nonzero()[0])
+                raise LinkPlanError(
+                    f"{rule}: episode {e}, step {s} has arrival {int(arrival[e, s])}, "
+                    f"free_at {int(free_at[e, s])}"
+                )
+
+    @property
+    def num_episodes(self) -> int:
+        """Number of episodes ``E``."""
+        return int(self.arrival.shape[0])
+
+    def select(self, idx: torch.Tensor) -> LinkPlan:
+        """The plan of the episodes ``idx`` (extras included)."""
+        return LinkPlan(
+            arrival=self.arrival[idx],
+            free_at=self.free_at[idx],
+            extras={k: v[idx] for k, v in self.extras.items()},
+        )
+
+    def is_instant(self) -> bool:
+        """Whether this is the instant link's plan: every answer at once, the link free next step."""
+        t = torch.arange(self.arrival.shape[1], dtype=torch.int64)
+        return bool((self.arrival == t).all() and (self.free_at == t + 1).all())
 
 
 class Link(ABC):
@@ -106,20 +169,18 @@ class InstantLink(Link):
         return True
 
 
-class NetworkModel(ABC):
-    """The link between the robots of a batched env and the cloud.
+class BudgetModel(ABC):
+    """How many cloud requests the robots of a batched env may still send in their episodes.
 
     Args:
         num_envs: batch size of the env.
-        bytes_per_query: bytes sent per cloud query (for the accounting).
     """
 
     #: Name stored in run metadata and traces files.
-    name: str = "network"
+    name: str = "budget"
 
-    def __init__(self, num_envs: int, bytes_per_query: float = 0.0) -> None:
+    def __init__(self, num_envs: int) -> None:
         self.num_envs = num_envs
-        self.bytes_per_query = float(bytes_per_query)
 
     @abstractmethod
     def reset(self, mask: torch.Tensor, budget: torch.Tensor) -> None:
@@ -127,38 +188,29 @@ class NetworkModel(ABC):
 
     @abstractmethod
     def can_query(self) -> torch.Tensor:
-        """``[num_envs]`` bool: a request sent now would be accepted."""
+        """``[num_envs]`` bool: the budget allows a request now."""
 
     @abstractmethod
     def budget_left(self) -> torch.Tensor:
-        """``[num_envs]`` int64: queries the robot may still send this episode."""
+        """``[num_envs]`` int64: requests the robot may still send this episode."""
 
     @abstractmethod
-    def request(self, want: torch.Tensor) -> torch.Tensor:
-        """Send a request where ``want`` is set (only where :meth:`can_query` holds).
+    def spend(self, sent: torch.Tensor) -> None:
+        """Account for a request sent where ``sent`` is set (only where :meth:`can_query` holds)."""
 
-        Returns:
-            ``[num_envs]`` int64 delay in time steps until the answer arrives: 0 = at once,
-            :data:`LOST` = never. Entries where ``want`` is False are meaningless.
-        """
-
-    def advance(self, ended: torch.Tensor) -> None:
-        """Called when the time step ends where ``ended`` is set (links evolve with time)."""
-
-    def describe(self) -> dict:
+    def describe(self) -> dict[str, Any]:
         """Plain-dict description for metadata."""
-        return {"name": self.name, "bytes_per_query": self.bytes_per_query}
+        return {"name": self.name}
 
 
-class FixedBudget(NetworkModel):
-    """The paper's network model: ``N_budget`` cloud queries per episode, each answered at once."""
+class FixedBudget(BudgetModel):
+    """The paper's budget: ``N_budget`` cloud requests per episode, whatever the link does with them."""
 
     name = "fixed-budget"
 
-    def __init__(self, num_envs: int, bytes_per_query: float = 0.0) -> None:
-        super().__init__(num_envs, bytes_per_query)
+    def __init__(self, num_envs: int) -> None:
+        super().__init__(num_envs)
         self._left = torch.zeros(num_envs, dtype=torch.int64)
-        self._zero = torch.zeros(num_envs, dtype=torch.int64)
 
     def reset(self, mask: torch.Tensor, budget: torch.Tensor) -> None:
         self._left = torch.where(mask, budget, self._left)
@@ -169,6 +221,5 @@ class FixedBudget(NetworkModel):
     def budget_left(self) -> torch.Tensor:
         return self._left
 
-    def request(self, want: torch.Tensor) -> torch.Tensor:
-        self._left = self._left - want.to(torch.int64)
-        return self._zero
+    def spend(self, sent: torch.Tensor) -> None:
+        self._left = self._left - sent.to(torch.int64)

@@ -39,6 +39,8 @@ _REQUIRED_COLUMNS: dict[str, str] = {
     "cloud_conf": "floating",
 }
 _FEATURE_PREFIX = "feat_"
+#: Optional column: bytes a cloud request sent at that step uploads.
+_PAYLOAD_COLUMN = "payload_bytes"
 _EMBEDDING_PREFIX = "emb_"
 
 
@@ -64,6 +66,9 @@ class TraceBank:
         distance_scale: the env divides squared embedding distances by this (4 for unit vectors).
         trace_ids: ``[N]`` int64 stable ids of the traces (row ``i`` is trace ``trace_ids[i]``).
         provenance: where the bank came from (generator, version, seed, split, parameters).
+        payload_bytes: optional ``[N, T]`` float64 bytes a cloud request sent at each step uploads
+            (for example the size of a LIDAR scan); when absent, the env uses its scenario's
+            constant. Column ``payload_bytes`` of the traces file.
     """
 
     label: torch.Tensor
@@ -78,6 +83,7 @@ class TraceBank:
     distance_scale: float = 4.0
     trace_ids: torch.Tensor | None = None
     provenance: dict[str, Any] = field(default_factory=dict)
+    payload_bytes: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         if self.label.ndim != 2:
@@ -106,6 +112,16 @@ class TraceBank:
             value = getattr(self, name)
             if value.numel() and (float(value.min()) < 0.0 or float(value.max()) > 1.0):
                 raise ValueError(f"{name} values must lie in [0, 1]")
+        if self.payload_bytes is not None:
+            payload = torch.as_tensor(self.payload_bytes)
+            if payload.shape != shape:
+                raise ValueError(f"payload_bytes has shape {tuple(payload.shape)}, expected {tuple(shape)}")
+            if payload.is_complex() or payload.dtype == torch.bool:
+                raise ValueError(f"payload_bytes must be numeric bytes, got {payload.dtype}")
+            payload = payload.to(torch.float64)
+            if payload.numel() and not bool((torch.isfinite(payload) & (payload >= 0)).all()):
+                raise ValueError("payload_bytes values must be finite and non-negative")
+            object.__setattr__(self, "payload_bytes", payload)
         if self.trace_ids is None:
             object.__setattr__(self, "trace_ids", torch.arange(shape[0], dtype=torch.int64))
         elif self.trace_ids.shape != (shape[0],):
@@ -138,6 +154,7 @@ class TraceBank:
             distance_scale=self.distance_scale,
             trace_ids=self.trace_ids[rows],
             provenance=dict(self.provenance),
+            payload_bytes=None if self.payload_bytes is None else self.payload_bytes[rows],
         )
 
     def pairwise_distance(self) -> torch.Tensor:
@@ -175,6 +192,8 @@ class TraceBank:
             "cloud_pred": self.cloud_pred.reshape(-1).numpy(),
             "cloud_conf": self.cloud_conf.reshape(-1).numpy(),
         }
+        if self.payload_bytes is not None:
+            columns[_PAYLOAD_COLUMN] = self.payload_bytes.reshape(-1).numpy()
         flat_features = self.features.reshape(n * horizon, -1).numpy()
         for i, name in enumerate(self.feature_names):
             columns[_FEATURE_PREFIX + name] = flat_features[:, i]
@@ -226,8 +245,9 @@ class TraceBank:
         """Read a traces file, validating its schema.
 
         The file needs the columns ``trace_id, t, label, robot_pred, robot_conf, cloud_pred,
-        cloud_conf`` (integers and floats as named), any number of ``feat_<name>`` float columns
-        and optionally ``emb_<i>`` embedding columns; every trace must have the steps ``0..T-1``.
+        cloud_conf`` (integers and floats as named), any number of ``feat_<name>`` float columns,
+        optionally ``emb_<i>`` embedding columns and an optional numeric ``payload_bytes`` column;
+        every trace must have the steps ``0..T-1``.
 
         Raises:
             TraceFileError: naming the missing or mistyped column, or the inconsistency found.
@@ -263,12 +283,13 @@ class TraceBank:
                 raise TraceFileError(f"{source}: column {column!r} must be {kind}, got {dtype}")
         feature_cols = [c for c in frame.columns if c.startswith(_FEATURE_PREFIX)]
         emb_cols = sorted(c for c in frame.columns if c.startswith(_EMBEDDING_PREFIX))
-        for column in feature_cols + emb_cols:
+        payload_cols = [_PAYLOAD_COLUMN] if _PAYLOAD_COLUMN in frame.columns else []
+        for column in feature_cols + emb_cols + payload_cols:
             if not pd.api.types.is_numeric_dtype(frame[column].dtype):
                 raise TraceFileError(
                     f"{source}: column {column!r} must be numeric, got {frame[column].dtype}"
                 )
-        if frame[list(_REQUIRED_COLUMNS) + feature_cols + emb_cols].isna().any().any():
+        if frame[list(_REQUIRED_COLUMNS) + feature_cols + emb_cols + payload_cols].isna().any().any():
             bad = [c for c in frame.columns if frame[c].isna().any()]
             raise TraceFileError(f"{source}: missing values in column(s) {bad}")
         frame = frame.sort_values(["trace_id", "t"], kind="stable")
@@ -320,6 +341,7 @@ class TraceBank:
                 distance_scale=float(meta.get("distance_scale", 4.0)),
                 trace_ids=torch.as_tensor(ids, dtype=torch.int64),
                 provenance=provenance,
+                payload_bytes=grid(_PAYLOAD_COLUMN, torch.float64) if payload_cols else None,
             )
         except ValueError as exc:
             raise TraceFileError(f"{source}: {exc}") from exc

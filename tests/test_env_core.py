@@ -7,7 +7,6 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from offbench.envs.network import FixedBudget, NetworkModel
 from offbench.envs.offload import OffloadEnv, budget_from_fraction
 from offbench.envs.rewards import REWARD_PRESETS, RewardModel, reward_preset
 from offbench.envs.synthetic import synthetic_bank
@@ -202,43 +201,3 @@ def test_initial_cloud_label_quirk():
     assert td["action_mask"][:, 1].all()
     out = _step(env, [1, 1])  # reuse the free cloud answer: correct at t = 0
     assert out["info", "correct"].all()
-
-
-class _DelayedLink(NetworkModel):
-    """A test link: every query is accepted and answered ``delay`` time steps later."""
-
-    name = "test-delay"
-
-    def __init__(self, num_envs: int, delay: int = 2) -> None:
-        super().__init__(num_envs, bytes_per_query=100.0)
-        self.inner = FixedBudget(num_envs)
-        self.delay = delay
-
-    def reset(self, mask, budget):
-        self.inner.reset(mask, budget)
-
-    def can_query(self):
-        return self.inner.can_query()
-
-    def budget_left(self):
-        return self.inner.budget_left()
-
-    def request(self, want):
-        self.inner.request(want)
-        return torch.full((self.num_envs,), self.delay, dtype=torch.int64)
-
-
-def test_delayed_cloud_answers_fill_the_cache_when_they_arrive():
-    bank = synthetic_bank(num_traces=1, horizon=6, seed=2)
-    env = OffloadEnv(bank, num_envs=1, budget_fracs=(1.0,), network=lambda n: _DelayedLink(n, delay=2))
-    env.reset()
-    out = _step(env, [3])  # asked at t=0, arrives at t=2
-    assert out["info", "cloud_delay"].item() == 2 and out["info", "bytes_sent"].item() == 100.0
-    assert not out["info", "correct"].item()  # the answer is not there yet: empty cache
-    assert not out["action_mask"][0, 1]
-    assert not out["action_mask"][0, 1]
-    out = _step(env, [2])  # t=1; by t=2 the answer for x_0 has arrived
-    assert out["action_mask"][0, 1]
-    out = _step(env, [1])  # t=2: reuse it
-    assert out["info", "correct"].item() == bool(bank.label[0, 0] == bank.label[0, 2])
-    assert out["observation"][0, env.obs_index("cloud_age")] == pytest.approx(3 / 6)
