@@ -7,7 +7,8 @@
    >= 1,000,000; the published env does about 21,800 stepping only, 3,300 with resets), with the
    paper's instant link and with a delayed link (delays of 1-5 steps, 2% losses).
 2. The exact oracle on the whole evaluation protocol (2,000 episodes, T = 80; target <= 10 s), both
-   as the bare dynamic program and as a policy through the collector.
+   as the bare dynamic program and as a policy through the collector; and with the delayed link
+   (target <= 30 s).
 3. The CLI: every baseline plus the oracle on Faces-v0, full protocol (target <= 60 s).
 """
 
@@ -82,7 +83,8 @@ def bench_oracle(repeats: int) -> None:
     import offbench
     from offbench.baselines.oracle import OraclePolicy
     from offbench.baselines.oracle_dp import solve_oracle
-    from offbench.evaluation import EvalProtocol, evaluate_policy
+    from offbench.envs.offload import OffloadEnv
+    from offbench.evaluation import EvalProtocol, derive_seed, evaluate_policy
 
     protocol = EvalProtocol()
     for env_id in ("Faces-v0", "Faces-Staged-v0"):
@@ -102,6 +104,27 @@ def bench_oracle(repeats: int) -> None:
         print(f"{env_id}: solve_oracle on {rows.numel()} episodes (T={env.horizon}): {seconds:.2f} s")
         seconds = _best_of(lambda: evaluate_policy(env, OraclePolicy(env), protocol), repeats)
         print(f"{env_id}: oracle policy through the collector, {rows.numel()} episodes: {seconds:.2f} s")
+
+        # The delayed link, with one link per (trace, trial) as an evaluation draws them.
+        link = delayed_link()
+        trials = torch.arange(protocol.trials).repeat_interleave(protocol.episodes_per_trial)
+        keys = torch.tensor([derive_seed("link", int(bank.trace_ids[r]), int(k)) for r, k in zip(rows, trials)])
+        plan = link.plan(keys, torch.zeros(rows.numel(), env.horizon, dtype=torch.float64))
+
+        def solve_delayed() -> None:
+            solve_oracle(
+                bank.label[rows], bank.robot_pred[rows], bank.robot_conf[rows],
+                bank.cloud_pred[rows], bank.cloud_conf[rows], budgets,
+                reward=env.reward_model, num_classes=bank.num_classes, protocol=env.protocol, link=plan,
+            )
+
+        seconds = _best_of(solve_delayed, repeats)
+        print(f"{env_id} + {link.name} link (delays 1-5, 2% lost): solve_oracle on {rows.numel()} episodes, "
+              f"one link per trace and trial: {seconds:.2f} s (target <= 30 s)")
+        slow = OffloadEnv(bank, num_envs=protocol.episodes_per_trial, protocol=env.protocol, link=link, privileged=True)
+        seconds = _best_of(lambda: evaluate_policy(slow, OraclePolicy(slow), protocol), repeats)
+        print(f"{env_id} + {link.name} link: oracle policy through the collector, {rows.numel()} episodes "
+              f"(one link per trace): {seconds:.2f} s")
 
 
 def bench_cli() -> None:

@@ -270,8 +270,10 @@ class OffloadEnv(EnvBase):
         """Fix the episodes the next resets play, for evaluation.
 
         Episode ``i`` goes to slot ``i % num_envs``; each slot plays its episodes in order and,
-        when they run out, samples episodes as in training (their ``info.episode`` is -1).
-        Call :meth:`reset` afterwards.
+        when they run out, replays its last one with ``info.episode`` -1 (frames that belong to no
+        scheduled episode, while other slots finish theirs; replaying keeps every slot on the
+        schedule's traces and links, so the oracle has nothing new to solve). A slot with no
+        scheduled episode samples episodes as in training. Call :meth:`reset` afterwards.
 
         Args:
             rows: ``[E]`` bank rows.
@@ -310,12 +312,14 @@ class OffloadEnv(EnvBase):
 
         self._sched_rows, self._sched_budget, self._sched_episode = lay(rows), lay(budgets), lay(ids)
         self._sched_key = lay(keys)
+        self._sched_count = (self._sched_rows >= 0).sum(dim=1)
         self._sched_pos = torch.zeros(self.num_envs, dtype=torch.int64)
 
     def clear_schedule(self) -> None:
         """Go back to sampling every episode (training mode)."""
         empty = torch.full((self.num_envs, 0), -1, dtype=torch.int64)
         self._sched_rows = self._sched_budget = self._sched_episode = self._sched_key = empty
+        self._sched_count = torch.zeros(self.num_envs, dtype=torch.int64)
         self._sched_pos = torch.zeros(self.num_envs, dtype=torch.int64)
 
     # ------------------------------------------------------------------ reset
@@ -338,14 +342,16 @@ class OffloadEnv(EnvBase):
             keys = torch.randint(_KEY_HIGH, (n,), generator=self.rng)
         episode = torch.full((n,), -1, dtype=torch.int64)
         if self._sched_rows.shape[1]:
-            pos = self._sched_pos.clamp(max=self._sched_rows.shape[1] - 1)
-            planned = self._sched_rows[self._arange, pos]
-            take = mask & (self._sched_pos < self._sched_rows.shape[1]) & (planned >= 0)
-            rows = torch.where(take, planned, rows)
+            count = self._sched_count
+            ahead = self._sched_pos < count
+            # The next scheduled episode, or (schedule done) the slot's last one again.
+            pos = torch.minimum(self._sched_pos, count - 1).clamp(min=0)
+            take = mask & (count > 0)
+            rows = torch.where(take, self._sched_rows[self._arange, pos], rows)
             budgets = torch.where(take, self._sched_budget[self._arange, pos], budgets)
-            episode = torch.where(take, self._sched_episode[self._arange, pos], episode)
+            episode = torch.where(take & ahead, self._sched_episode[self._arange, pos], episode)
             keys = torch.where(take, self._sched_key[self._arange, pos], keys)
-            self._sched_pos = self._sched_pos + (mask & (self._sched_pos < self._sched_rows.shape[1])).long()
+            self._sched_pos = self._sched_pos + (mask & ahead).long()
 
         self._row = torch.where(mask, rows, self._row)
         self._budget = torch.where(mask, budgets, self._budget)

@@ -167,6 +167,16 @@ def test_schedule_plays_given_episodes():
     assert td["privileged", "trace_id"][0].item() == 5
     assert td["privileged", "budget"][0].item() == 4
     assert out["info", "episode"].tolist() == [0, 1]
+    # Slot 1's schedule is done: it replays its last episode, which belongs to no schedule entry.
+    assert td["privileged", "trace_id"][1].item() == 7 and td["privileged", "budget"][1].item() == 2
+    out = _step(env, [2, 2])
+    assert out["info", "episode"].tolist() == [2, -1]
+    # A slot with no scheduled episode at all samples training episodes.
+    env = OffloadEnv(bank, num_envs=3, privileged=True, seed=1)
+    env.set_schedule(torch.tensor([3, 7]), torch.tensor([1, 2]))
+    td = env.reset()
+    assert td["privileged", "trace_id"][:2].tolist() == [3, 7]
+    assert _step(env, [2, 2, 2])["info", "episode"].tolist() == [0, 1, -1]
 
 
 def test_bad_inputs_raise_clear_errors():

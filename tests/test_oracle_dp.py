@@ -16,6 +16,7 @@ import torch
 
 import offbench.baselines.oracle_dp as oracle_dp
 from offbench.baselines.oracle_dp import solve_oracle
+from offbench.envs.network import LOST, LinkPlan
 from offbench.envs.rewards import LOSSES, NO_PREDICTION, REWARD_PRESETS, RewardModel
 
 CUSTOM = RewardModel(alpha=3.0, beta=0.5, costs=(0.3, 0.7, 1.1, 2.9))
@@ -45,7 +46,8 @@ class Trace:
 
 @dataclasses.dataclass(frozen=True)
 class State:
-    """The reference simulator's state: step, caches as (pred, conf) or None, budget, step flags."""
+    """The reference simulator's state: step, caches as (pred, conf) or None, budget, step flags,
+    the step the link takes a request again and the step of the request whose answer is awaited."""
 
     t: int = 0
     robot: tuple[int, float] | None = None
@@ -53,10 +55,25 @@ class State:
     budget_left: int = 0
     robot_queried: bool = False
     cloud_queried: bool = False
+    link_free: int = 0
+    pending: int | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """One episode's link plan as plain tuples (see ``LinkPlan``)."""
+
+    arrival: tuple[int, ...]
+    free_at: tuple[int, ...]
+
+    @classmethod
+    def instant(cls, horizon: int) -> Plan:
+        return cls(tuple(range(horizon)), tuple(range(1, horizon + 1)))
 
 
 class Reference:
-    """Plain-Python episode dynamics of docs/dynamics.md (fixed budget, answers arrive at once)."""
+    """Plain-Python episode dynamics of docs/dynamics.md: fixed budget, a link plan (default the
+    instant link: answers arrive at once)."""
 
     def __init__(
         self,
@@ -66,6 +83,7 @@ class Reference:
         num_classes: int,
         protocol: str,
         initial_cloud_label: bool = False,
+        plan: Plan | None = None,
     ) -> None:
         self.trace = trace
         self.budget = budget
@@ -74,6 +92,7 @@ class Reference:
         self.protocol = protocol
         self.initial_cloud_label = initial_cloud_label
         self.horizon = len(trace.label)
+        self.plan = plan or Plan.instant(self.horizon)
 
     def reset(self) -> State:
         cloud = (self.trace.label[0], 1.0) if self.initial_cloud_label else None
@@ -86,17 +105,43 @@ class Reference:
         """The action mask of docs/dynamics.md: what a policy may choose in ``state``."""
         staged = self.protocol == "staged"
         robot_free = not (staged and state.robot_queried)
-        cloud_free = state.budget_left > 0 and not (staged and state.cloud_queried)
+        cloud_free = self._can_send(state) and not (staged and state.cloud_queried)
         return (state.robot is not None, state.cloud is not None, robot_free, cloud_free)
+
+    def _can_send(self, state: State) -> bool:
+        return state.budget_left > 0 and state.t >= state.link_free
 
     def _output(self, cache: tuple[int, float] | None, t: int) -> float:
         pred, conf = cache if cache is not None else (NO_PREDICTION, 0.0)
         return _loss(self.reward.loss, pred, conf, self.trace.label[t], self.num_classes)
 
+    def _send(self, state: State) -> State:
+        """A request at step ``t``: budget, link, and the answer at once or awaited."""
+        t, tr = state.t, self.trace
+        arrival = self.plan.arrival[t]
+        cloud, pending = state.cloud, state.pending
+        if arrival == t:
+            cloud = (tr.cloud_pred[t], tr.cloud_conf[t])
+        elif arrival != LOST:
+            pending = t
+        return dataclasses.replace(
+            state, cloud=cloud, pending=pending, budget_left=state.budget_left - 1, link_free=self.plan.free_at[t]
+        )
+
+    def _next_step(self, state: State) -> State:
+        """End the time step; the awaited answer enters the cloud cache at the start of its step."""
+        t = state.t + 1
+        cloud, pending = state.cloud, state.pending
+        if pending is not None and self.plan.arrival[pending] <= t:
+            if t < self.horizon:
+                cloud = (self.trace.cloud_pred[pending], self.trace.cloud_conf[pending])
+            pending = None
+        return dataclasses.replace(state, t=t, cloud=cloud, pending=pending, robot_queried=False, cloud_queried=False)
+
     def step(self, state: State, action: int) -> tuple[State, float, int]:
         """One decision: the next state, the reward and the executed action."""
         tr, t, beta = self.trace, state.t, self.reward.beta
-        if action == 3 and state.budget_left == 0:
+        if action == 3 and not self._can_send(state):
             action = 2
         if self.protocol == "staged":
             if action == 2 and state.robot_queried:
@@ -105,29 +150,21 @@ class Reference:
                 action = 1
         cost = beta * self.reward.costs[action]
         if self.protocol == "paper":
-            robot, cloud, budget_left = state.robot, state.cloud, state.budget_left
             if action == 2:
-                robot = (tr.robot_pred[t], tr.robot_conf[t])
+                state = dataclasses.replace(state, robot=(tr.robot_pred[t], tr.robot_conf[t]))
             elif action == 3:
-                budget_left -= 1
-                cloud = (tr.cloud_pred[t], tr.cloud_conf[t])
-            out = robot if action in (0, 2) else cloud
+                state = self._send(state)
+            out = state.robot if action in (0, 2) else state.cloud
             rew = -self.reward.alpha * self._output(out, t) - cost
-            return State(t + 1, robot, cloud, budget_left), rew, action
+            return self._next_step(state), rew, action
         if action == 2:
             nxt = dataclasses.replace(state, robot=(tr.robot_pred[t], tr.robot_conf[t]), robot_queried=True)
             return nxt, -cost, action
         if action == 3:
-            nxt = dataclasses.replace(
-                state,
-                cloud=(tr.cloud_pred[t], tr.cloud_conf[t]),
-                budget_left=state.budget_left - 1,
-                cloud_queried=True,
-            )
-            return nxt, -cost, action
+            return dataclasses.replace(self._send(state), cloud_queried=True), -cost, action
         out = state.robot if action == 0 else state.cloud
         rew = -self.reward.alpha * self._output(out, t) - cost
-        return State(t + 1, state.robot, state.cloud, state.budget_left), rew, action
+        return self._next_step(state), rew, action
 
     def option(self, state: State, executed: int) -> int | None:
         """The oracle's option index of a decision that ends a step (``None`` if it does not).
@@ -222,10 +259,39 @@ def random_traces(n: int, horizon: int, num_classes: int, seed: int, continuous:
     return traces
 
 
+def random_plans(horizon: int, n: int, seed: int, kind: str) -> list[Plan]:
+    """Random link plans: ``"delays"`` (0-3 steps, sometimes busy one more step), ``"losses"``
+    (answers at once or lost, timeout 1-3 steps) or ``"both"``."""
+    gen = torch.Generator().manual_seed(seed)
+    plans = []
+    for _ in range(n):
+        t = torch.arange(horizon)
+        delay = torch.randint(0, 4, (horizon,), generator=gen) if kind != "losses" else torch.zeros(horizon, dtype=torch.int64)
+        busy = (torch.rand(horizon, generator=gen) < 0.3).long() if kind != "losses" else torch.zeros(horizon, dtype=torch.int64)
+        lost = torch.rand(horizon, generator=gen) < (0.3 if kind != "delays" else 0.0)
+        timeout = torch.randint(1, 4, (horizon,), generator=gen)
+        arrival = torch.where(lost, LOST, t + delay)
+        free_at = torch.where(lost, t + timeout, torch.maximum(t + delay + busy, t + 1))
+        plans.append(Plan(tuple(arrival.tolist()), tuple(free_at.tolist())))
+    return plans
+
+
 def solve(
-    traces: list[Trace], budgets: list[int], reward: RewardModel, num_classes: int, protocol: str, init: bool = False
+    traces: list[Trace],
+    budgets: list[int],
+    reward: RewardModel,
+    num_classes: int,
+    protocol: str,
+    init: bool = False,
+    plans: list[Plan] | None = None,
 ):
-    """solve_oracle on plain-Python traces."""
+    """solve_oracle on plain-Python traces (and link plans; default: the instant link)."""
+    link = None
+    if plans is not None:
+        link = LinkPlan(
+            arrival=torch.tensor([p.arrival for p in plans], dtype=torch.int64),
+            free_at=torch.tensor([p.free_at for p in plans], dtype=torch.int64),
+        )
     return solve_oracle(
         torch.tensor([tr.label for tr in traces], dtype=torch.int64),
         torch.tensor([tr.robot_pred for tr in traces], dtype=torch.int64),
@@ -237,25 +303,32 @@ def solve(
         num_classes=num_classes,
         protocol=protocol,
         initial_cloud_label=init,
+        link=link,
     )
 
 
 def _check_against_brute_force(
-    traces: list[Trace], reward: RewardModel, num_classes: int, protocol: str, init: bool
+    traces: list[Trace],
+    reward: RewardModel,
+    num_classes: int,
+    protocol: str,
+    init: bool,
+    plans: list[Plan] | None = None,
 ) -> None:
-    """Value, replay and tie rule of every trace at budgets 0, 1, T // 2 and T + 2."""
-    episodes, budgets = [], []
-    for tr in traces:
+    """Value, replay and tie rule of every trace (over its link plan) at budgets 0, 1, T // 2, T + 2."""
+    episodes, budgets, links = [], [], []
+    for k, tr in enumerate(traces):
         horizon = len(tr.label)
         for budget in sorted({0, 1, horizon // 2, horizon + 2}):
             episodes.append(tr)
             budgets.append(budget)
-    sol = solve(episodes, budgets, reward, num_classes, protocol, init)
+            links.append(plans[k] if plans is not None else Plan.instant(horizon))
+    sol = solve(episodes, budgets, reward, num_classes, protocol, init, links if plans is not None else None)
     width = len(episodes[0].label) * (3 if protocol == "staged" else 1)
     assert sol.value.dtype == torch.float64 and sol.value.shape == (len(episodes),)
     assert sol.actions.dtype == torch.int64 and sol.actions.shape == (len(episodes), width)
     for i, (tr, budget) in enumerate(zip(episodes, budgets)):
-        ref = Reference(tr, budget, reward, num_classes, protocol, init)
+        ref = Reference(tr, budget, reward, num_classes, protocol, init, links[i])
         value = float(sol.value[i])
         plans = ref.all_plans()
         best = max(ret for ret, _ in plans)
@@ -292,6 +365,68 @@ def test_staged_matches_brute_force(loss: str, reward_name: str, init: bool) -> 
     for horizon in (1, 2, 3):
         traces = random_traces(3, horizon, 3, seed + 100 * horizon, continuous=horizon == 2)
         _check_against_brute_force(traces, reward, 3, "staged", init)
+
+
+@pytest.mark.parametrize("kind", ["delays", "losses", "both"])
+@pytest.mark.parametrize("loss", LOSS_NAMES)
+@pytest.mark.parametrize("reward_name", sorted(REWARDS))
+def test_paper_with_a_link_matches_brute_force(kind: str, loss: str, reward_name: str) -> None:
+    reward = dataclasses.replace(REWARDS[reward_name], loss=loss)
+    seed = 3000 + LOSS_NAMES.index(loss) * 10 + sorted(REWARDS).index(reward_name) + 100 * len(kind)
+    for horizon in (2, 4, 6):
+        traces = random_traces(3, horizon, 3, seed + horizon, continuous=horizon == 4)
+        _check_against_brute_force(traces, reward, 3, "paper", False, random_plans(horizon, 3, seed + horizon, kind))
+
+
+@pytest.mark.parametrize("init", [False, True])
+@pytest.mark.parametrize("kind", ["delays", "losses", "both"])
+@pytest.mark.parametrize("loss", LOSS_NAMES)
+@pytest.mark.parametrize("reward_name", sorted(REWARDS))
+def test_staged_with_a_link_matches_brute_force(kind: str, loss: str, reward_name: str, init: bool) -> None:
+    reward = dataclasses.replace(REWARDS[reward_name], loss=loss)
+    seed = 4000 + LOSS_NAMES.index(loss) * 10 + sorted(REWARDS).index(reward_name) + 100 * len(kind) + 7 * init
+    for horizon in (2, 3):
+        traces = random_traces(3, horizon, 3, seed + horizon, continuous=horizon == 2)
+        _check_against_brute_force(traces, reward, 3, "staged", init, random_plans(horizon, 3, seed + horizon, kind))
+
+
+@pytest.mark.parametrize("protocol,init", [("paper", False), ("staged", False), ("staged", True)])
+@pytest.mark.parametrize("kind", ["instant", "both"])
+def test_longer_episodes_with_a_link_match_memoised_search(protocol: str, init: bool, kind: str) -> None:
+    reward = REWARD_PRESETS["paper-code"]
+    horizon = 14
+    traces = random_traces(3, horizon, 4, 91 + len(protocol) + init, continuous=False)
+    plans = random_plans(horizon, 3, 5, "both") if kind == "both" else [Plan.instant(horizon)] * 3
+    budgets = [0, 2, 5, 16]
+    episodes = [tr for tr in traces for _ in budgets]
+    links = [p for p in plans for _ in budgets]
+    sol = solve(episodes, budgets * len(traces), reward, 4, protocol, init, links)
+    for i, (tr, budget) in enumerate(zip(episodes, budgets * len(traces))):
+        ref = Reference(tr, budget, reward, 4, protocol, init, links[i])
+        assert float(sol.value[i]) == pytest.approx(ref.optimum(), abs=1e-9)
+        replayed, as_given, _ = ref.replay(sol.actions[i].tolist())
+        assert as_given and replayed == pytest.approx(float(sol.value[i]), abs=1e-9)
+
+
+def test_an_instant_plan_is_the_instant_link() -> None:
+    """An explicit instant plan (or a delay of 0) gives exactly the plans and values of no plan."""
+    episodes, budgets = _random_batch(21, 5, 12, continuous=True)
+    for protocol in ("paper", "staged"):
+        plain = solve(episodes, budgets, CUSTOM, 5, protocol)
+        instant = solve(episodes, budgets, CUSTOM, 5, protocol, plans=[Plan.instant(12)] * len(episodes))
+        assert torch.equal(plain.value, instant.value) and torch.equal(plain.actions, instant.actions)
+
+
+def test_delays_and_losses_cost_something() -> None:
+    """A slower, lossier link can only lower the optimum, and the budget's reduction holds."""
+    episodes, budgets = _random_batch(8, 6, 12, continuous=False)
+    for protocol in ("paper", "staged"):
+        fast = solve(episodes, budgets, REWARD_PRESETS["paper-code"], 5, protocol)
+        for kind in ("delays", "losses", "both"):
+            plans = random_plans(12, len(episodes), 17, kind)
+            slow = solve(episodes, budgets, REWARD_PRESETS["paper-code"], 5, protocol, plans=plans)
+            assert (slow.value <= fast.value + 1e-9).all()
+            assert (slow.value < fast.value - 1e-9).any()
 
 
 @pytest.mark.parametrize("protocol,init", [("paper", False), ("staged", False), ("staged", True)])
@@ -343,23 +478,27 @@ def _random_batch(seed: int, n_traces: int, horizon: int, continuous: bool) -> t
 
 @pytest.mark.parametrize("protocol,init", [("paper", False), ("staged", False), ("staged", True)])
 @pytest.mark.parametrize("loss", LOSS_NAMES)
-def test_batching_does_not_change_results(protocol: str, init: bool, loss: str, monkeypatch) -> None:
+@pytest.mark.parametrize("linked", [False, True])
+def test_batching_does_not_change_results(protocol: str, init: bool, loss: str, linked: bool, monkeypatch) -> None:
     reward = dataclasses.replace(CUSTOM, loss=loss)
     episodes, budgets = _random_batch(5 + len(protocol) + init, 6, 12, continuous=loss == "cross-entropy")
-    together = solve(episodes, budgets, reward, 5, protocol, init)
+    # Two plans per trace, so that some episodes share a trace but not a link.
+    plans = random_plans(12, 2, 31, "both") if linked else [Plan.instant(12)] * 2
+    links = [plans[i % 2] for i in range(len(episodes))]
+    together = solve(episodes, budgets, reward, 5, protocol, init, links)
     for i, (tr, budget) in enumerate(zip(episodes, budgets)):
-        alone = solve([tr], [budget], reward, 5, protocol, init)
+        alone = solve([tr], [budget], reward, 5, protocol, init, [links[i]])
         assert torch.equal(alone.value, together.value[i : i + 1])
         assert torch.equal(alone.actions, together.actions[i : i + 1])
     # Forcing one trace per DP group and tiny blocks of cache tables must not change anything.
     monkeypatch.setattr(oracle_dp, "_MAX_CHUNK_STATES", 1)
     monkeypatch.setattr(oracle_dp, "_TABLE_BLOCK", 2)
-    chunked = solve(episodes, budgets, reward, 5, protocol, init)
+    chunked = solve(episodes, budgets, reward, 5, protocol, init, links)
     assert torch.equal(chunked.value, together.value)
     assert torch.equal(chunked.actions, together.actions)
     # And the longer episodes still replay to their value.
     for i in range(0, len(episodes), 5):
-        ref = Reference(episodes[i], budgets[i], reward, 5, protocol, init)
+        ref = Reference(episodes[i], budgets[i], reward, 5, protocol, init, links[i])
         replayed, as_given, _ = ref.replay(together.actions[i].tolist())
         assert as_given and replayed == pytest.approx(float(together.value[i]), abs=1e-9)
 

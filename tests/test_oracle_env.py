@@ -14,12 +14,13 @@ from offbench.baselines.oracle_dp import solve_oracle
 from offbench.envs.offload import OffloadEnv
 from offbench.envs.rewards import RewardModel, reward_preset
 from offbench.envs.synthetic import synthetic_bank
-from offbench.evaluation import EvalProtocol, evaluate_policy
+from offbench.evaluation import EvalProtocol, evaluate_policy, play_schedule
 from offbench.registry import BuildContext, algo_registry
+from toy_links import ConstantDelayLink, RandomLink, ScriptedLink
 
 
 def _play_sequences(
-    env: OffloadEnv, row: int, budget: int, sequences: torch.Tensor
+    env: OffloadEnv, row: int, budget: int, sequences: torch.Tensor, link_key: int = 0
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Play action sequences (one per env slot) on the same episode through the real env.
 
@@ -29,7 +30,7 @@ def _play_sequences(
         ignored).
     """
     n, length = sequences.shape
-    env.set_schedule(torch.full((n,), row), torch.full((n,), budget))
+    env.set_schedule(torch.full((n,), row), torch.full((n,), budget), link_keys=torch.full((n,), link_key))
     td = env.reset()
     total = torch.zeros(n, dtype=torch.float64)
     alive = torch.ones(n, dtype=torch.bool)
@@ -48,13 +49,80 @@ def _all_sequences(length: int) -> torch.Tensor:
     return torch.tensor(list(itertools.product(range(4), repeat=length)), dtype=torch.int64)
 
 
-def _solve_row(bank, row: int, budget: int, reward: RewardModel, protocol: str):
+def _solve_row(bank, row: int, budget: int, reward: RewardModel, protocol: str, link=None):
     rows = slice(row, row + 1)
     return solve_oracle(
         bank.label[rows], bank.robot_pred[rows], bank.robot_conf[rows], bank.cloud_pred[rows],
         bank.cloud_conf[rows], torch.tensor([budget]), reward=reward, num_classes=bank.num_classes,
-        protocol=protocol,
+        protocol=protocol, link=link,
     )
+
+
+LINKS = {
+    "delay2": ConstantDelayLink(2),
+    "lost": ScriptedLink(delay=1, lost_at=(1, 2), timeout=2),
+    "random": RandomLink(low=0, high=2, p_loss=0.25, timeout=2, p_busy=0.3),
+}
+
+
+def _valid_sequence_returns(make_env, row: int, budget: int, link_key: int) -> tuple[torch.Tensor, list[list[int]]]:
+    """Every valid action sequence of one episode, found through the real env.
+
+    Breadth first: each prefix is replayed from reset in its own env slot, the ``action_mask`` the
+    env then shows says which actions extend it, and a prefix whose episode is done is a complete
+    sequence.
+
+    Returns:
+        The return of every valid sequence and the sequences.
+    """
+    prefixes = torch.zeros((1, 0), dtype=torch.int64)
+    returns, sequences = [], []
+    while prefixes.shape[0]:
+        n, depth = prefixes.shape
+        env = make_env(n)
+        env.set_schedule(torch.full((n,), row), torch.full((n,), budget), link_keys=torch.full((n,), link_key))
+        td = env.reset()
+        total = torch.zeros(n, dtype=torch.float64)
+        done = torch.zeros(n, dtype=torch.bool)
+        for k in range(depth):
+            td = env.step(TensorDict({"action": prefixes[:, k]}, batch_size=[n]))["next"]
+            total += td["reward"].squeeze(-1).double()
+            done = td["done"].squeeze(-1)
+        returns.append(total[done])
+        sequences += prefixes[done].tolist()
+        mask = td["action_mask"]
+        grown = [
+            torch.cat([prefixes[~done & mask[:, a]], torch.full((int((~done & mask[:, a]).sum()), 1), a)], dim=1)
+            for a in range(4)
+        ]
+        prefixes = torch.cat(grown)
+    return torch.cat(returns), sequences
+
+
+@pytest.mark.parametrize("protocol,horizon", [("paper", 7), ("staged", 4)])
+@pytest.mark.parametrize("reward_name", ["paper-code", "paper-text"])
+@pytest.mark.parametrize("link", sorted(LINKS))
+def test_dp_with_a_link_matches_brute_force_through_env(protocol, horizon, reward_name, link):
+    """Delays, losses and both: the oracle is the best valid sequence through the real env."""
+    reward = reward_preset(reward_name)
+    bank = synthetic_bank(num_traces=2, horizon=horizon, num_classes=3, seed=5, robot_accuracy=0.5)
+
+    def make_env(n: int) -> OffloadEnv:
+        return OffloadEnv(bank, num_envs=n, protocol=protocol, reward=reward, link=LINKS[link], privileged=True)
+
+    probe = make_env(1)
+    for row in range(bank.num_traces):
+        for key in (3, 4):
+            plan = probe.episode_link(torch.tensor([row]), torch.tensor([key]))
+            for budget in sorted({1, 2, horizon}):
+                returns, sequences = _valid_sequence_returns(make_env, row, budget, key)
+                solution = _solve_row(bank, row, budget, reward, protocol, link=plan)
+                assert solution.value.item() == pytest.approx(returns.max().item(), abs=1e-4)
+                # The plan is one of the valid sequences, and earns the optimum.
+                plan_actions = solution.actions[0][solution.actions[0] >= 0].tolist()
+                assert plan_actions in sequences
+                earned = returns[sequences.index(plan_actions)].item()
+                assert earned == pytest.approx(solution.value.item(), abs=1e-4)
 
 
 @pytest.mark.parametrize("protocol,horizon", [("paper", 5), ("staged", 2)])
@@ -198,3 +266,44 @@ def test_no_policy_beats_the_oracle_on_any_episode(env_id):
     worst = (others["return"] - others["oracle"]).max()
     assert worst <= 1e-3, others.loc[(others["return"] - others["oracle"]).idxmax()]
     assert set(others.algo) == {e.id for e in algo_registry.entries() if not e.learns} - {"oracle"}
+
+
+@pytest.mark.parametrize("protocol", ["paper", "staged"])
+def test_no_policy_beats_the_oracle_with_a_delayed_link(protocol):
+    """Every heuristic, and random over seeds, on every episode of a congested Faces env."""
+    from offbench.baselines.heuristics import (
+        AllCloudPolicy, AllRobotPolicy, BudgetAwarePolicy, PercentilePolicy, RandomPolicy, ThresholdPolicy,
+    )
+
+    faces = offbench.make_env("Faces-v0", num_traces=20)
+    link = RandomLink(low=1, high=5, p_loss=0.1, timeout=4, p_busy=0.2)
+    protocol_ = EvalProtocol(num_traces=20, budget_fracs=(0.1, 0.2, 0.5, 1.0), trials=1)
+    rows, _, budgets = protocol_.trial_schedule(faces.horizon)
+    env = OffloadEnv(faces.bank, num_envs=rows.numel(), protocol=protocol, link=link, privileged=True)
+    oracle = play_schedule(env, OraclePolicy(env), rows, budgets)
+    dp = solve_oracle(
+        faces.bank.label[rows], faces.bank.robot_pred[rows], faces.bank.robot_conf[rows],
+        faces.bank.cloud_pred[rows], faces.bank.cloud_conf[rows], budgets, reward=env.reward_model,
+        num_classes=faces.bank.num_classes, protocol=protocol,
+        link=env.episode_link(rows, faces.bank.trace_ids[rows]),
+    )
+    # The oracle as a policy earns the DP's value on every episode, through the collector.
+    assert torch.allclose(torch.tensor(oracle["return"].to_numpy()), dp.value, atol=1e-3)
+    instant = solve_oracle(
+        faces.bank.label[rows], faces.bank.robot_pred[rows], faces.bank.robot_conf[rows],
+        faces.bank.cloud_pred[rows], faces.bank.cloud_conf[rows], budgets, reward=env.reward_model,
+        num_classes=faces.bank.num_classes, protocol=protocol,
+    )
+    assert (dp.value <= instant.value + 1e-9).all() and (dp.value < instant.value - 1).any()
+    policies = {
+        "all-robot": AllRobotPolicy(env),
+        "all-cloud": AllCloudPolicy(env),
+        "threshold": ThresholdPolicy(env, 0.6),
+        "percentile": PercentilePolicy(env, faces.bank.robot_conf),
+        "budget-aware": BudgetAwarePolicy(env, 0.25),
+        **{f"random-{seed}": RandomPolicy(env, seed=seed) for seed in range(4)},
+    }
+    for name, policy in policies.items():
+        frame = play_schedule(env, policy, rows, budgets)
+        gap = torch.tensor(frame["return"].to_numpy()) - dp.value
+        assert gap.max().item() <= 1e-3, (name, gap.max().item())
