@@ -129,8 +129,8 @@ def test_masked_and_cloud_answer_with_the_instant_link():
     assert not info["lost"].item()
 
 
-def _bank_with_payload(payload: torch.Tensor) -> TraceBank:
-    bank = synthetic_bank(num_traces=payload.shape[0], horizon=payload.shape[1], seed=4)
+def _bank_with_payload(payload: torch.Tensor, horizon: int | None = None) -> TraceBank:
+    bank = synthetic_bank(num_traces=payload.shape[0], horizon=horizon or payload.shape[1], seed=4)
     fields = {f: getattr(bank, f) for f in ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features")}
     return TraceBank(**fields, feature_names=bank.feature_names, num_classes=bank.num_classes, payload_bytes=payload)
 
@@ -164,10 +164,8 @@ def test_payload_goes_to_the_link_and_to_bytes_sent(tmp_path):
     with pytest.raises(ValueError, match="non-negative"):
         OffloadEnv(plain, payload_bytes=-1.0)
     with pytest.raises(ValueError, match="payload_bytes has shape"):
-        _bank_with_payload(payload).subset([0]).__class__(
-            **{**{f: getattr(bank, f) for f in ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features")},
-               "feature_names": bank.feature_names, "num_classes": bank.num_classes, "payload_bytes": payload[:, :2]}
-        )
+        _bank_with_payload(payload[:, :2], horizon=5)
+    assert torch.equal(bank.subset([1]).payload_bytes, payload[1:])
     with pytest.raises(ValueError, match="finite and non-negative"):
         _bank_with_payload(-payload)
 
