@@ -97,24 +97,6 @@ class LinkPlan:
                     f"free_at {int(free_at[e, s])}"
                 )
 
-    @property
-    def num_episodes(self) -> int:
-        """Number of episodes ``E``."""
-        return int(self.arrival.shape[0])
-
-    def select(self, idx: torch.Tensor) -> LinkPlan:
-        """The plan of the episodes ``idx`` (extras included)."""
-        return LinkPlan(
-            arrival=self.arrival[idx],
-            free_at=self.free_at[idx],
-            extras={k: v[idx] for k, v in self.extras.items()},
-        )
-
-    def is_instant(self) -> bool:
-        """Whether this is the instant link's plan: every answer at once, the link free next step."""
-        t = torch.arange(self.arrival.shape[1], dtype=torch.int64)
-        return bool((self.arrival == t).all() and (self.free_at == t + 1).all())
-
 
 class Link(ABC):
     """An uplink from the robot to the cloud: turns per-episode keys into a :class:`LinkPlan`.

@@ -236,8 +236,9 @@ def test_link_plan_contract_errors():
     with pytest.raises(LinkPlanError, match="integer"):
         LinkPlan(arrival=t.float(), free_at=t + 1)
     ok = LinkPlan(arrival=torch.where(t == 2, LOST, t + 1).to(torch.int32), free_at=(t + 2).to(torch.int32))
-    assert ok.arrival.dtype == torch.int64 and not ok.is_instant()
-    assert InstantLink().plan(torch.zeros(2, dtype=torch.int64), torch.zeros(2, 4, dtype=torch.float64)).is_instant()
+    assert ok.arrival.dtype == torch.int64 and ok.free_at.dtype == torch.int64
+    instant = InstantLink().plan(torch.zeros(2, dtype=torch.int64), torch.zeros(2, 4, dtype=torch.float64))
+    assert torch.equal(instant.arrival, t) and torch.equal(instant.free_at, t + 1)
 
     class _Short(ConstantDelayLink):
         def plan(self, keys, payload_bytes):
