@@ -445,8 +445,9 @@ def _backward(
         rr = out_r[:, t, :n_r]  # [U, R]
         rc = out_c[:, t, :n_c]  # [U, C]
         rr_q = out_r[u_idx, t, qr]  # [U]
+        # Budget b maps to b (clipped to the next step's levels) without a request, to b - 1 with
+        # one; b_now <= b_next + 1 always, so b - 1 needs no clipping.
         keep = torch.arange(b_now + 1, device=device).clamp(max=b_next)
-        spend = (torch.arange(1, b_now + 1, device=device) - 1).clamp(max=b_next)
 
         # ---- No request sent: the link state moves on and a due answer enters the cloud cache.
         if n_j == 1 and value.shape[1] == 1:
@@ -460,7 +461,9 @@ def _backward(
                 nxt = nxt.gather(3, c_map[:, :, None, :, None].expand(shape))
         nxt = nxt[:, :, :, :n_c]
         # Robot query: robot holds qr (paper and staged alike).
-        v_rq = nxt[u_idx, :, qr][..., keep]  # [U, J, C, B+1]
+        v_rq = nxt[u_idx, :, qr]  # [U, J, C, B'+1]
+        if b_now != b_next:
+            v_rq = v_rq[..., keep]
 
         # ---- A request sent now (link free, budget left): the cloud cache holds its answer once
         # it is in; otherwise the current cache stays until the arrival.
@@ -472,7 +475,7 @@ def _backward(
             sent = value[u_idx, link.sent_state[:, t]]  # [U, R', C', B'+1]
             c_map = torch.where(in_next[:, None], qc[:, None], torch.arange(n_c, device=device))
             v_cq = sent.gather(2, c_map[:, None, :, None].expand(num, sent.shape[1], n_c, sent.shape[3]))
-        v_cq = v_cq[..., spend]
+        v_cq = v_cq[..., :b_now]
         blank = torch.full((*v_cq.shape[:3], 1), neg_inf, dtype=f64, device=device)
         v_cq = torch.cat([blank, v_cq], dim=3)  # budget 0: no request
         v_both = v_cq[u_idx, qr]  # [U, Cq, B+1]
@@ -527,10 +530,18 @@ def _backward(
         # group within the tolerance of the best, as n0 * (1 + n1 * (1 + n2)) with n_g "group g is
         # not tied" (integer arithmetic is much faster than chained where). In a busy link state
         # one of the first two groups is always tied.
-        group = (q_none < threshold).to(torch.int8) * ((q_rob < threshold).to(torch.int8) + 1)
-        thr0 = threshold[:, 0]
-        inner = (q_cld < thr0).to(torch.int8) if staged else torch.zeros((), dtype=torch.int8)
-        group[:, 0] = (q_none[:, 0] < thr0) * ((q_rob[:, 0] < thr0) * (inner + 1) + 1)
+        n_none = (q_none < threshold).to(torch.int8)
+        n_rob = (q_rob < threshold).to(torch.int8)
+        if not staged:
+            # Paper: group 2 (cloud) is n0 * n1, which in a busy state never happens.
+            group = n_none * (n_rob + 1)
+        else:
+            n_cld = (q_cld < threshold[:, 0]).to(torch.int8)
+            if n_j == 1:
+                group = n_none * (n_rob * (n_cld[:, None] + 1) + 1)
+            else:
+                group = n_none * (n_rob + 1)
+                group[:, 0] = n_none[:, 0] * (n_rob[:, 0] * (n_cld + 1) + 1)
         # The option of each group does not depend on the budget or the link: one per (r, c).
         table = torch.empty((num, n_r, n_c, 4 if staged else 3), dtype=torch.int8, device=device)
         table[..., 0] = none_out
