@@ -65,7 +65,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..envs.network import LOST, LinkPlan
+from ..envs.network import LinkPlan
 from ..envs.rewards import LOSSES, NO_PREDICTION, RewardModel
 from ..threads import torch_threads
 

@@ -30,6 +30,7 @@ __all__ = [
     "EPISODE_COLUMNS",
     "ActionCheck",
     "InvalidActionError",
+    "link_keys",
 ]
 
 #: Columns of the per-episode table :func:`evaluate_policy` returns (the pipeline adds run_id,
@@ -51,6 +52,9 @@ EPISODE_COLUMNS = (
     "decisions",
     "bytes_sent",
     "masked_actions",
+    "cloud_answers",
+    "lost_requests",
+    "mean_cloud_delay",
 )
 
 
@@ -187,11 +191,17 @@ class ActionCheck(TensorDictModuleBase):
         return out
 
 
-def play_schedule(env: Any, policy: Any, rows: torch.Tensor, budgets: torch.Tensor) -> pd.DataFrame:
+def play_schedule(
+    env: Any,
+    policy: Any,
+    rows: torch.Tensor,
+    budgets: torch.Tensor,
+    link_keys: torch.Tensor | None = None,
+) -> pd.DataFrame:
     """Play given episodes with a policy through a TorchRL Collector; one row per episode.
 
-    Episode ``i`` (bank row ``rows[i]``, ``budgets[i]`` cloud queries) goes to env slot
-    ``i % num_envs``. The collector gathers ``num_envs * T`` frames per batch, and batches are
+    Episode ``i`` (bank row ``rows[i]``, ``budgets[i]`` cloud queries, link key
+    ``link_keys[i]``) goes to env slot ``i % num_envs``. The collector gathers ``num_envs * T`` frames per batch, and batches are
     summed into the per-episode totals until every scheduled episode has finished, so memory stays
     bounded however long staged episodes get.
 
@@ -207,7 +217,7 @@ def play_schedule(env: Any, policy: Any, rows: torch.Tensor, budgets: torch.Tens
     decisions = 3 if env.protocol == "staged" else 1
     frames = env.num_envs * env.horizon
     max_batches = per_slot * decisions
-    env.set_schedule(rows, budgets)
+    env.set_schedule(rows, budgets, link_keys=link_keys)
     collector = Collector(
         env,
         policy,
@@ -247,11 +257,16 @@ def play_schedule(env: Any, policy: Any, rows: torch.Tensor, budgets: torch.Tens
             **as_int,
             "accuracy": (totals["correct"] / totals["scored"].clamp(min=1)).numpy(),
             "bytes_sent": totals["bytes_sent"].numpy(),
+            # Mean steps from request to answer over the answers that arrived (NaN: none did).
+            "mean_cloud_delay": (totals["cloud_answer_delay"] / totals["cloud_answers"]).numpy(),
         }
     )
 
 
-_COUNTS = ("n_reuse_robot", "n_reuse_cloud", "robot_queries", "cloud_queries", "decisions", "masked_actions")
+_COUNTS = (
+    "n_reuse_robot", "n_reuse_cloud", "robot_queries", "cloud_queries", "decisions", "masked_actions",
+    "cloud_answers", "lost_requests",
+)
 
 
 def _episode_sums(batch: Any, num_episodes: int) -> dict[str, torch.Tensor]:
@@ -261,9 +276,10 @@ def _episode_sums(batch: Any, num_episodes: int) -> dict[str, torch.Tensor]:
     # Frames outside the schedule have episode -1: shift by one and drop bin 0.
     bins = info.get("episode").reshape(-1) + 1
 
-    def total(value: torch.Tensor) -> torch.Tensor:
-        # Per-batch sums in float32 (a batch is at most T decisions per slot), then float64.
-        sums = torch.zeros(num_episodes + 1).index_add_(0, bins, value.reshape(-1).to(torch.float32))
+    def total(value: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        # Per-batch sums in float32 (a batch is at most T decisions per slot), then float64;
+        # bytes in float64 throughout (float32 would round sums of 400-KB payloads).
+        sums = torch.zeros(num_episodes + 1, dtype=dtype).index_add_(0, bins, value.reshape(-1).to(dtype))
         return sums[1:].to(torch.float64)
 
     action = info.get("action")
@@ -283,9 +299,21 @@ def _episode_sums(batch: Any, num_episodes: int) -> dict[str, torch.Tensor]:
         "decisions": total(torch.ones_like(action)),
         "correct": total(info.get("correct")),
         "scored": total(scored),
-        "bytes_sent": total(info.get("bytes_sent")),
+        "bytes_sent": total(info.get("bytes_sent"), torch.float64),
         "masked_actions": total(masked),
+        "cloud_answers": total(info.get("cloud_answer")),
+        "cloud_answer_delay": total(info.get("cloud_answer_delay")),
+        "lost_requests": total(info.get("lost")),
     }
+
+
+def link_keys(trace_ids: torch.Tensor, trial: int) -> torch.Tensor:
+    """Per-episode link keys of an evaluation trial: a function of the trace and the trial only.
+
+    So every policy, and every budget fraction of a trace, meets the same link realisation on the
+    same (trace, trial) episode: comparisons stay paired, and the oracle reads the same plan.
+    """
+    return torch.tensor([derive_seed("link", int(t), int(trial)) for t in trace_ids.tolist()], dtype=torch.int64)
 
 
 def evaluate_policy(
@@ -322,13 +350,14 @@ def evaluate_policy(
         )
     rows, fracs, budgets = protocol.trial_schedule(env.horizon)
     per_trial = protocol.episodes_per_trial
+    trace_ids = env.bank.trace_ids[rows]
     parts = []
     for trial in range(protocol.trials):
         trial_seed = derive_seed(seed, "trial", trial)
         torch.manual_seed(trial_seed)
         if reseed is not None:
             reseed(policy, trial_seed)
-        part = play_schedule(env, policy, rows, budgets)
+        part = play_schedule(env, policy, rows, budgets, link_keys=link_keys(trace_ids, trial))
         part["trial"] = trial
         parts.append(part)
     table = pd.concat(parts, ignore_index=True)

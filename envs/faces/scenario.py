@@ -16,6 +16,7 @@ from typing import Any
 
 from ...options import Option
 from ...registry import EnvEntry
+from ..links import make_link, network_option
 from ..offload import DEFAULT_BUDGET_FRACS, OffloadEnv
 from ..rewards import LOSSES, REWARD_PRESETS, reward_preset
 from ..traces import SPLIT_PLACEHOLDER, check_trace_path, load_split_traces
@@ -25,7 +26,12 @@ from .models import CLOUD_MODELS
 
 _PLACEHOLDER = re.compile(r"\{[^{}]*\}")
 
-__all__ = ["make_faces", "FACES_V0", "FACES_STAGED_V0", "FACES_OPTIONS"]
+__all__ = ["make_faces", "FACES_V0", "FACES_STAGED_V0", "FACES_OPTIONS", "FACE_PAYLOAD_BYTES"]
+
+#: Bytes a Faces cloud query uploads: one 640x480 camera frame as a quality-75 JPEG is about
+#: 40 KB (an assumption of offbench's; the paper gives no figure). Only a congested link
+#: (``network=...``) turns it into delay; with the paper's instant link it is accounting only.
+FACE_PAYLOAD_BYTES = 40_000.0
 
 
 def make_faces(
@@ -51,6 +57,9 @@ def make_faces(
     traces: str | None = None,
     privileged: bool = False,
     initial_cloud_label: bool = False,
+    network: Any = "instant",
+    payload_bytes: float = FACE_PAYLOAD_BYTES,
+    step_seconds: float = 0.1,
     env_id: str | None = None,
 ) -> OffloadEnv:
     """Build a Faces env.
@@ -77,6 +86,10 @@ def make_faces(
             (:func:`~offbench.envs.traces.load_split_traces`).
         privileged: emit the whole episode under ``"privileged"`` (for the oracle only).
         initial_cloud_label: staged quirk of the published code (cloud cache starts with y_0).
+        network: the link to the cloud (``offbench.envs.links.make_link`` spec; default the
+            paper's instant link, with which a cloud answer arrives at once).
+        payload_bytes: bytes one cloud query uploads (one camera frame).
+        step_seconds: seconds per time step (the link's clock).
         env_id: registry id to record.
 
     Returns:
@@ -107,6 +120,8 @@ def make_faces(
         budget_fracs=tuple(budget_fracs),
         privileged=privileged,
         initial_cloud_label=initial_cloud_label,
+        link=make_link(network, step_seconds=step_seconds),
+        payload_bytes=float(payload_bytes),
         env_id=env_id or ("Faces-Staged-v0" if protocol == "staged" else "Faces-v0"),
         seed=seed,
     )
@@ -194,6 +209,15 @@ FACES_OPTIONS: dict[str, Option] = {
     "initial_cloud_label": Option(
         "bool", default=False,
         doc="staged quirk of the published code: the cloud cache starts with y_0 for free",
+    ),
+    "network": network_option("instant"),
+    "payload_bytes": Option(
+        "float", default=FACE_PAYLOAD_BYTES, low=0.0,
+        doc="bytes one cloud query uploads (default: one 640x480 JPEG camera frame, about 40 KB)",
+    ),
+    "step_seconds": Option(
+        "float", default=0.1, low=0.0, low_open=True,
+        doc="seconds per time step (10 Hz video by default): the link's clock",
     ),
 }
 

@@ -2,7 +2,7 @@
 
 Link scenarios add episode columns: ``cloud_answers`` (answers that arrived within the episode),
 ``lost_requests``, ``mean_cloud_delay`` (steps from request to answer, over the episode's answers)
-and ``bytes_sent``; their run.json describes the link (``env.network``) and may give the seconds
+and ``bytes_sent``; their run.json describes the link (``env.link``) and may give the seconds
 per step (``env.step_seconds``). A block gets a link section only when these columns exist and the
 link did something (a delay, a loss, or an answer that did not arrive): with the paper's instant
 link every answer arrives at once and there is nothing to show.
@@ -70,11 +70,19 @@ def link_varies(episodes: pd.DataFrame) -> bool:
     return False
 
 
+def _link_description(env: Mapping[str, Any]) -> Mapping[str, Any]:
+    """The link part of a run.json's ``env`` (``env.link``; ``env.network`` in older runs)."""
+    for key in ("link", "network"):
+        if isinstance(env.get(key), Mapping):
+            return env[key]
+    return {}
+
+
 def _env_facts(runs: list[Mapping[str, Any]], key: str) -> set:
     values = set()
     for run in runs:
         env = run.get("env") if isinstance(run.get("env"), Mapping) else {}
-        network = env.get("network") if isinstance(env.get("network"), Mapping) else {}
+        network = _link_description(env)
         value = env.get(key, network.get(key))
         values.add(float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None)
     return values
@@ -135,13 +143,16 @@ def link_summary(episodes: pd.DataFrame, runs: list[Mapping[str, Any]]) -> LinkS
 
 
 def capacity_of(run: Mapping[str, Any]) -> tuple[str, float] | None:
-    """The link capacity a run.json's ``env.network`` states: ``(key, value)``, or None.
+    """The link capacity a run.json's ``env.link`` states: ``(key, value)``, or None.
 
     The first numeric entry whose name mentions capacity or bandwidth, at the top level of the
     description or one level down, in key order.
     """
     env = run.get("env") if isinstance(run.get("env"), Mapping) else {}
-    network = env.get("network") if isinstance(env.get("network"), Mapping) else {}
+    network = _link_description(env)
+    capacity = network.get("capacity")
+    if isinstance(capacity, Mapping) and isinstance(capacity.get("mean_mbps"), (int, float)):
+        return "capacity.mean_mbps", float(capacity["mean_mbps"])
     levels = [("", network)] + [(f"{k}.", v) for k, v in sorted(network.items()) if isinstance(v, Mapping)]
     for prefix, level in levels:
         for key in sorted(level):
