@@ -4,9 +4,11 @@
     python benchmarks/bench_speed.py --only env # one of: env, oracle, cli
 
 1. Faces env steps per second with a random policy at ``num_envs`` 4096, through TorchRL (target
-   >= 1,000,000; the published env does about 21,800 stepping only, 3,300 with resets).
+   >= 1,000,000; the published env does about 21,800 stepping only, 3,300 with resets), with the
+   paper's instant link and with a delayed link (delays of 1-5 steps, 2% losses).
 2. The exact oracle on the whole evaluation protocol (2,000 episodes, T = 80; target <= 10 s), both
-   as the bare dynamic program and as a policy through the collector.
+   as the bare dynamic program and as a policy through the collector; and with the delayed link
+   (target <= 30 s).
 3. The CLI: every baseline plus the oracle on Faces-v0, full protocol (target <= 60 s).
 """
 
@@ -18,8 +20,19 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import torch
+
+# The delayed link of the benchmarks is the tests' random link (tests/toy_links.py).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+
+def delayed_link():
+    """The benchmarks' congested link: delays uniform in 1-5 steps, 2% losses (timeout 5 steps)."""
+    from toy_links import RandomLink
+
+    return RandomLink(low=1, high=5, p_loss=0.02, timeout=5)
 
 
 def _best_of(fn, repeats: int) -> float:
@@ -31,13 +44,21 @@ def _best_of(fn, repeats: int) -> float:
     return min(times)
 
 
-def bench_env(num_envs: int, steps: int, repeats: int) -> None:
+def bench_env(num_envs: int, steps: int, repeats: int, delayed: bool = True) -> None:
     import offbench
     from offbench.baselines.heuristics import RandomPolicy
+    from offbench.envs.offload import OffloadEnv
     from torchrl.collectors import Collector
 
+    cases = []
     for env_id in ("Faces-v0", "Faces-Staged-v0"):
         env = offbench.make_env(env_id, num_envs=num_envs, seed=0, split="train")
+        cases.append((env_id, env))
+        if delayed:
+            link = delayed_link()
+            slow = OffloadEnv(env.bank, num_envs=num_envs, protocol=env.protocol, link=link, seed=0)
+            cases.append((f"{env_id} + {link.name} link (delays 1-5, 2% lost)", slow))
+    for env_id, env in cases:
         policy = RandomPolicy(env, seed=0)
         env.rollout(env.horizon, policy, break_when_any_done=False)  # warm-up
         seconds = _best_of(lambda: env.rollout(steps, policy, break_when_any_done=False), repeats)
@@ -62,7 +83,8 @@ def bench_oracle(repeats: int) -> None:
     import offbench
     from offbench.baselines.oracle import OraclePolicy
     from offbench.baselines.oracle_dp import solve_oracle
-    from offbench.evaluation import EvalProtocol, evaluate_policy
+    from offbench.envs.offload import OffloadEnv
+    from offbench.evaluation import EvalProtocol, derive_seed, evaluate_policy
 
     protocol = EvalProtocol()
     for env_id in ("Faces-v0", "Faces-Staged-v0"):
@@ -83,6 +105,27 @@ def bench_oracle(repeats: int) -> None:
         seconds = _best_of(lambda: evaluate_policy(env, OraclePolicy(env), protocol), repeats)
         print(f"{env_id}: oracle policy through the collector, {rows.numel()} episodes: {seconds:.2f} s")
 
+        # The delayed link, with one link per (trace, trial) as an evaluation draws them.
+        link = delayed_link()
+        trials = torch.arange(protocol.trials).repeat_interleave(protocol.episodes_per_trial)
+        keys = torch.tensor([derive_seed("link", int(bank.trace_ids[r]), int(k)) for r, k in zip(rows, trials)])
+        plan = link.plan(keys, torch.zeros(rows.numel(), env.horizon, dtype=torch.float64))
+
+        def solve_delayed() -> None:
+            solve_oracle(
+                bank.label[rows], bank.robot_pred[rows], bank.robot_conf[rows],
+                bank.cloud_pred[rows], bank.cloud_conf[rows], budgets,
+                reward=env.reward_model, num_classes=bank.num_classes, protocol=env.protocol, link=plan,
+            )
+
+        seconds = _best_of(solve_delayed, repeats)
+        print(f"{env_id} + {link.name} link (delays 1-5, 2% lost): solve_oracle on {rows.numel()} episodes, "
+              f"one link per trace and trial: {seconds:.2f} s (target <= 30 s)")
+        slow = OffloadEnv(bank, num_envs=protocol.episodes_per_trial, protocol=env.protocol, link=link, privileged=True)
+        seconds = _best_of(lambda: evaluate_policy(slow, OraclePolicy(slow), protocol), repeats)
+        print(f"{env_id} + {link.name} link: oracle policy through the collector, {rows.numel()} episodes "
+              f"(one link per trace): {seconds:.2f} s")
+
 
 def bench_cli() -> None:
     algos = "random,all-robot,all-cloud,threshold,percentile,budget-aware,oracle"
@@ -101,7 +144,10 @@ def main() -> None:
     parser.add_argument("--num-envs", type=int, default=4096)
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, help="torch threads (default: torch's; offbench runs cells on 1)")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} cores")
     if args.only in (None, "env"):
         bench_env(args.num_envs, args.steps, args.repeats)

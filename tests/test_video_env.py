@@ -105,9 +105,10 @@ def test_every_disputed_frame_was_checked_by_hand(bank):
 def test_payload_is_the_jpeg_size_of_each_step(bank):
     payload = step_payload_bytes(bank)
     assert payload.shape == bank.label.shape and int(payload.min()) > 1000
+    assert torch.equal(bank.payload_bytes, payload.to(torch.float64))
     env = offbench.make_env("Video-v0")
     rows = split_rows(bank, "test")
-    assert env.network.bytes_per_query == pytest.approx(float(payload[rows].double().mean()))
+    assert torch.equal(env.bank.payload_bytes, bank.payload_bytes[rows])
 
 
 @pytest.mark.parametrize("split", ["train", "val", "test"])
@@ -168,18 +169,23 @@ def test_no_policy_beats_the_oracle_on_any_video_episode(every_policy):
     assert (others["return"] - others["oracle"]).max() <= 1e-3
 
 
-def _brute_force(env: OffloadEnv, row: int, budget: int, sequences: torch.Tensor) -> torch.Tensor:
+def _best_valid_return(env: OffloadEnv, row: int, budget: int, sequences: torch.Tensor) -> float:
+    """The best return over the sequences that take only actions the env's mask allows."""
     n, length = sequences.shape
     env.set_schedule(torch.full((n,), row), torch.full((n,), budget))
-    env.reset()
+    td = env.reset()
     total = torch.zeros(n, dtype=torch.float64)
+    valid = torch.ones(n, dtype=torch.bool)
     for k in range(length):
-        total += env.step(TensorDict({"action": sequences[:, k]}, batch_size=[n]))["next", "reward"].squeeze(-1).double()
-    return total
+        valid &= td["action_mask"].gather(1, sequences[:, k : k + 1]).squeeze(1)
+        td = env.step(TensorDict({"action": sequences[:, k]}, batch_size=[n]))["next"]
+        total += td["reward"].squeeze(-1).double()
+    return total[valid].max().item()
 
 
 def test_oracle_is_exact_on_video_traces(bank):
-    """The first 5 steps of real test traces: the dynamic program equals brute force over 4^5 plans."""
+    """The first 5 steps of real test traces: the dynamic program equals the best of the 4^5 plans
+    that take only allowed actions, played through the env."""
     rows = split_rows(bank, "test")[:4]
     short = TraceBank(
         label=bank.label[rows, :5], robot_pred=bank.robot_pred[rows, :5], robot_conf=bank.robot_conf[rows, :5],
@@ -191,7 +197,7 @@ def test_oracle_is_exact_on_video_traces(bank):
     env = OffloadEnv(short, num_envs=sequences.shape[0])
     for row in range(short.num_traces):
         for budget in (0, 1, 5):
-            best = _brute_force(env, row, budget, sequences).max().item()
+            best = _best_valid_return(env, row, budget, sequences)
             solution = solve_oracle(
                 short.label[row : row + 1], short.robot_pred[row : row + 1], short.robot_conf[row : row + 1],
                 short.cloud_pred[row : row + 1], short.cloud_conf[row : row + 1], torch.tensor([budget]),

@@ -224,7 +224,7 @@ def test_a_users_bank_replays_with_its_splits(tmp_path):
     val = offbench.make_env("Video-v0", traces=str(path), split="val")
     assert test.bank.num_traces == 6 and val.bank.num_traces == 6
     assert set(test.bank.trace_ids.tolist()) == set(bank.provenance["splits"]["test"])
-    assert test.network.bytes_per_query > 1000
+    assert torch.equal(test.bank.payload_bytes, step_payload_bytes(test.bank).double())
     check_env_specs(test)
     # A plain traces file without a split record replays for test, with a warning for the others.
     first = TraceBank.from_parquet(path)

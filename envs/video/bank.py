@@ -12,6 +12,7 @@ This is the cheap, pure half of a build (numpy and pandas only): it takes the fr
   ``segment``), its clip drawn with ``clip_weights``. A cut between segments is the robot turning
   to another scene: the frame difference jumps there, and so may the label.
 * **Confidences** are calibrated on training frames only (:mod:`.calibration`).
+* **Payload**: the bank's per-step ``payload_bytes`` is the JPEG size of that step's frame.
 * **Embedding**: the grey thumbnail projected on its first ``embedding_dim`` principal components
   (fitted on training frames), normalised to unit length, so the env can tell how far the view
   moved since a cached answer.
@@ -315,6 +316,7 @@ def assemble_bank(
         embedding=None if emb is None else torch.from_numpy(emb[index]),
         distance_scale=4.0,
         trace_ids=torch.arange(index.shape[0], dtype=torch.int64),
+        payload_bytes=torch.from_numpy(frames["payload_bytes"].to_numpy(np.float64)[index]),
         provenance=meta,
     )
     bank.provenance["statistics"] = bank_statistics(bank)
@@ -347,12 +349,18 @@ def select_traces(bank: TraceBank, rows: torch.Tensor) -> TraceBank:
         name: getattr(bank, name)[rows]
         for name in ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features", "trace_ids")
     }
-    embedding = None if bank.embedding is None else bank.embedding[rows]
-    return replace(bank, embedding=embedding, provenance=dict(bank.provenance), **tensors)
+    optional = {
+        name: None if getattr(bank, name) is None else getattr(bank, name)[rows]
+        for name in ("embedding", "payload_bytes")
+    }
+    return replace(bank, provenance=dict(bank.provenance), **tensors, **optional)
 
 
 def step_payload_bytes(bank: TraceBank) -> torch.Tensor:
-    """``[N, T]`` bytes a cloud query uploads at each step (the JPEG size of that step's frame).
+    """``[N, T]`` int64 bytes a cloud query uploads at each step (the JPEG size of that step's frame).
+
+    Rebuilt from the provenance (each trace's segments and each clip's per-frame sizes), so it
+    also checks the bank's ``payload_bytes`` column against where the traces came from.
 
     Raises:
         ValueError: if the bank does not record its traces' segments and the clips' upload sizes.

@@ -15,15 +15,14 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-import torch
 
 from ...options import Option, validate_options
 from ...registry import EnvEntry
-from ..network import FixedBudget
+from ..links import make_link, network_option
 from ..offload import DEFAULT_BUDGET_FRACS, OffloadEnv
 from ..rewards import LOSSES, REWARD_PRESETS, reward_preset
 from ..traces import SPLIT_PLACEHOLDER, TraceBank, check_trace_path, load_split_traces
-from .bank import select_traces, split_rows, step_payload_bytes
+from .bank import select_traces, split_rows
 
 __all__ = ["make_video", "load_bank", "default_bank_path", "VIDEO_OPTIONS", "VIDEO_V0", "ENV_ID"]
 
@@ -66,13 +65,6 @@ def _split_bank(traces: str | None, split: str) -> TraceBank:
     return load_split_traces(str(traces), split)
 
 
-def _payload_per_query(bank: TraceBank) -> float:
-    try:
-        return float(step_payload_bytes(bank).to(torch.float64).mean())
-    except ValueError:
-        return 0.0
-
-
 def make_video(
     *,
     num_envs: int = 1,
@@ -86,6 +78,8 @@ def make_video(
     budget_fracs: tuple[float, ...] = DEFAULT_BUDGET_FRACS,
     traces: str | None = None,
     privileged: bool = False,
+    network: Any = "instant",
+    step_seconds: float = 0.1,
     env_id: str = ENV_ID,
 ) -> OffloadEnv:
     """Build a recorded-video env (paper protocol: one decision per step).
@@ -100,22 +94,24 @@ def make_video(
         traces: a bank to replay instead of the shipped one (``offbench traces build-video``
             output, or any traces file; ``{split}`` in the path selects one file per split).
         privileged: emit the episode identity under ``"privileged"`` (for the oracle only).
+        network: the link to the cloud (``offbench.envs.links.make_link`` spec; default the
+            paper's instant link). A cloud query uploads that step's frame as a JPEG: the bank's
+            per-step ``payload_bytes``.
+        step_seconds: seconds per time step (the link's clock).
         env_id: registry id to record.
 
     Returns:
-        An :class:`OffloadEnv`; ``env.bank.provenance`` says where every trace came from, and
-        ``network.bytes_per_query`` is the mean JPEG size of the split's frames.
+        An :class:`OffloadEnv`; ``env.bank.provenance`` says where every trace came from.
     """
     rewards = reward_preset(reward, loss=loss, alpha=alpha, beta=beta, costs=costs)
     bank = _split_bank(traces, split)
-    payload = _payload_per_query(bank)
     return OffloadEnv(
         bank,
         num_envs=num_envs,
         protocol="paper",
         reward=rewards,
         budget_fracs=tuple(budget_fracs),
-        network=lambda n: FixedBudget(n, bytes_per_query=payload),
+        link=make_link(network, step_seconds=step_seconds),
         privileged=privileged,
         env_id=env_id,
         seed=seed,
@@ -138,6 +134,10 @@ VIDEO_OPTIONS: dict[str, Option] = {
         doc="a trace bank to replay instead of the shipped one ({split} selects one file per split)",
     ),
     "privileged": Option("bool", default=False, doc="emit the episode identity for the oracle"),
+    "network": network_option("instant"),
+    "step_seconds": Option(
+        "float", default=0.1, low=0.0, low_open=True, doc="seconds per time step (the link's clock)"
+    ),
 }
 
 
