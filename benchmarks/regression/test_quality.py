@@ -1,0 +1,77 @@
+"""The slow regression benchmark (run by hand, not in CI): quick-budget score of every learner.
+
+    python -m pytest benchmarks/regression/test_quality.py --benchmark-json=.benchmarks/slow.json
+    python -m benchmarks.regression.compare .benchmarks/slow.json
+
+Every learning algorithm of the registry is trained on Faces-v0 with seed 0 and the default
+benchmark's quick budget (250,000 frames), exactly as ``offbench run --quick`` does, and evaluated
+on the paper's protocol (2,000 paired episodes). ``quality_score[<algo>]`` is its mean normalised
+score. Training is seeded, so on one machine the score is the same on every run; another machine
+(other float rounding, other library builds) can train a different policy from the same seed, which
+is what the tolerances allow for. pytest-benchmark's time of each cell (training and evaluation)
+is shown, not judged: it depends on the machine's load, the frame budget does not.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+import offbench
+from offbench.grid import QUICK_TRAIN
+from offbench.registry import REFERENCE_IDS, algo_registry
+from offbench.results import read_run
+
+from .measure import load_average, record
+from .metrics import Measurement, Tolerance
+
+QUALITY_ENV = "Faces-v0"
+QUALITY_SEED = 0
+#: Default tolerance of a new learner's baseline entry (docs/ci.md explains per-learner choices).
+SCORE_TOLERANCE = Tolerance(absolute=0.1)
+
+
+@pytest.fixture(scope="module")
+def results_dir(tmp_path_factory) -> Path:
+    """One results directory for every learner, with the references of the score run first."""
+    out = tmp_path_factory.mktemp("quality")
+    result = offbench.run(envs=[QUALITY_ENV], algos=list(REFERENCE_IDS), seeds=[QUALITY_SEED], out=out)
+    assert result.ok, [o.error for o in result.failed]
+    return out
+
+
+@pytest.mark.parametrize("algo", [entry.id for entry in algo_registry.entries() if entry.learns])
+def test_quick_score(benchmark, algo: str, results_dir: Path) -> None:
+    """Mean normalised score after the quick training budget, on a fixed env and seed."""
+    benchmark.group = "quality"
+    load_before = load_average()
+    result = benchmark.pedantic(
+        offbench.run,
+        kwargs=dict(envs=[QUALITY_ENV], algos=[algo], seeds=[QUALITY_SEED], quick=True, out=results_dir),
+        rounds=1, iterations=1,
+    )
+    assert result.ok, [o.error for o in result.failed]
+    outcome = next(o for o in result.outcomes if o.cell.algo == algo)
+    run = read_run(outcome.run_dir)
+    train, budget = run["train"], run["train_budget"]
+    assert budget["name"] == "quick" and budget["frames"] == QUICK_TRAIN["frames"]
+    # Training stops at its time limit only once the limit has passed; a run cut short that way
+    # would score what this machine managed to train, not what the frame budget gives.
+    limit = budget["time_limit"]
+    assert limit is None or train["seconds"] < limit, (
+        f"{algo} hit its {limit} s time limit after {train['frames']} frames: this machine is too slow or "
+        "too loaded for a frame-budget score"
+    )
+    table = offbench.summary(result.episodes)
+    row = table[table["algo"] == algo].iloc[0]
+    record(benchmark, Measurement(
+        name=f"quality_score[{algo}]", group="quality", value=round(float(row["score"]), 4),
+        direction="higher", unit=f"mean normalised score on {QUALITY_ENV}, seed {QUALITY_SEED}, quick budget",
+        tolerance=SCORE_TOLERANCE,
+        detail={"env": QUALITY_ENV, "seed": QUALITY_SEED, "episodes": int(row["episodes"]),
+                "mean_return": round(float(row["mean_return"]), 3), "train_frames": train["frames"],
+                "train_s": train["seconds"], "frames_per_s": train["frames_per_s"],
+                "figure": f"{train['frames']:,} frames in {train['seconds']:.0f} s",
+                "load_average": {"before": load_before, "after": load_average()}},
+    ))

@@ -1,0 +1,168 @@
+"""The fast regression benchmarks (CI runs them after the tests): speed as ratios to references.
+
+    python -m pytest benchmarks/regression/test_speed.py --benchmark-json=.benchmarks/fast.json
+    python -m benchmarks.regression.compare .benchmarks/fast.json
+
+* ``env_speed[<env>]``: env steps/s of every registered scenario (random valid actions,
+  ``num_envs`` 4096, ``env.rollout`` over two horizons so resets are included), divided by the
+  steps/s of :class:`~.reference.EnvStepReference`. Higher is better.
+* ``oracle_time[<env>]``: :func:`~offbench.baselines.oracle_dp.solve_oracle` on the whole
+  evaluation protocol (2,000 episodes), divided by the time of
+  :class:`~.reference.BackwardInductionReference`. Lower is better.
+* ``cli_time[Faces-v0]``: ``offbench run`` of every baseline plus the oracle on Faces-v0, on a
+  smaller protocol than the paper's (20 test traces x 5 budget fractions x 1 trial = 100
+  episodes, so that three rounds fit in CI), divided by the time of a bare interpreter that imports
+  the same libraries. Lower is better.
+
+Scenarios and policies come from the registries, so ones added later are benchmarked without
+editing this file (a new one shows up in the compare table as ``new`` until the baseline is
+updated).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import offbench
+from offbench.baselines.heuristics import RandomPolicy
+from offbench.baselines.oracle_dp import solve_oracle
+from offbench.envs.network import FixedBudget
+from offbench.evaluation import EvalProtocol
+from offbench.registry import algo_registry, env_registry
+from offbench.results import load_episodes
+
+from .measure import time_against_reference, record
+from .metrics import Measurement, Tolerance
+from .reference import (
+    DP_REFERENCE,
+    ENV_REFERENCE,
+    STARTUP_REFERENCE,
+    BackwardInductionReference,
+    EnvStepReference,
+    run_startup_reference,
+)
+
+#: Batch size of the env benchmark (the performance target's).
+NUM_ENVS = 4096
+#: Steps per round of the env benchmark: two Faces horizons, so every slot resets once.
+ENV_STEPS = 160
+#: Measured rounds (after one warm-up round) of the in-process benchmarks.
+ROUNDS = 5
+#: Rounds of the CLI benchmark (each one is a new process of several seconds).
+CLI_ROUNDS = 3
+#: The CLI benchmark's protocol: smaller than the paper's (100 x 5 x 4) to fit in CI.
+CLI_PROTOCOL = ("--num-traces", "20", "--trials", "1")
+CLI_ENV = "Faces-v0"
+
+#: Default tolerances of new baseline entries (docs/ci.md explains the choice).
+SPEED_TOLERANCE = Tolerance(relative=0.6)
+CLI_TOLERANCE = Tolerance(relative=0.6)
+
+
+@pytest.mark.parametrize("env_id", env_registry.ids())
+def test_env_speed(benchmark, env_id: str) -> None:
+    """Env steps/s with random valid actions, as a multiple of the raw-torch step's speed."""
+    benchmark.group = "env steps"
+    # Built outside the timed part: a scenario may generate its data the first time.
+    env = offbench.make_env(env_id, num_envs=NUM_ENVS, seed=0, split="train")
+    policy = RandomPolicy(env, seed=0)
+    reference = EnvStepReference(NUM_ENVS)
+    paired = time_against_reference(
+        benchmark,
+        lambda: env.rollout(ENV_STEPS, policy, break_when_any_done=False),
+        lambda: reference.run(ENV_STEPS),
+        rounds=ROUNDS,
+    )
+    rollout = paired.result
+    # The timed work is what it claims: every step of every slot, valid actions only.
+    assert rollout.batch_size == torch.Size([NUM_ENVS, ENV_STEPS])
+    taken = rollout["action_mask"].gather(-1, rollout["action"].unsqueeze(-1))
+    assert bool(taken.all())
+    steps = NUM_ENVS * ENV_STEPS
+    detail = paired.detail()
+    detail.update(
+        env_steps_per_cpu_s=round(steps / paired.subject.best_cpu),
+        env_steps_per_s=round(steps / paired.subject.best_wall),
+        reference_steps_per_cpu_s=round(steps / paired.reference.best_cpu),
+        num_envs=NUM_ENVS,
+        steps_per_round=ENV_STEPS,
+        figure=f"{steps / paired.subject.best_wall:,.0f} steps/s ({steps / paired.subject.best_cpu:,.0f} per CPU-s)",
+    )
+    record(benchmark, Measurement(
+        name=f"env_speed[{env_id}]", group="env", value=round(1.0 / paired.time_ratio(), 4),
+        direction="higher", unit="env steps/s over reference steps/s", tolerance=SPEED_TOLERANCE,
+        reference=ENV_REFERENCE, detail=detail,
+    ))
+
+
+@pytest.mark.parametrize("env_id", env_registry.ids())
+def test_oracle_time(benchmark, env_id: str) -> None:
+    """The exact oracle on the evaluation protocol, as a multiple of the raw-torch DP's time."""
+    benchmark.group = "oracle"
+    protocol = EvalProtocol()
+    env = offbench.make_env(env_id, num_envs=1, split="test", privileged=True)
+    if not isinstance(env.network, FixedBudget):
+        pytest.skip(f"{env_id}: solve_oracle models the fixed budget, this scenario has {type(env.network).__name__}")
+    rows, _, budgets = protocol.trial_schedule(env.horizon)
+    rows, budgets = rows.repeat(protocol.trials), budgets.repeat(protocol.trials)
+    trace = env.episode_trace(rows)
+    reference = BackwardInductionReference(rows.numel(), horizon=env.horizon)
+
+    def solve():
+        return solve_oracle(
+            trace["label"], trace["robot_pred"], trace["robot_conf"], trace["cloud_pred"], trace["cloud_conf"],
+            budgets, reward=env.reward_model, num_classes=env.bank.num_classes, protocol=env.protocol,
+            initial_cloud_label=env.initial_cloud_label,
+        )
+
+    paired = time_against_reference(benchmark, solve, reference.run, rounds=ROUNDS)
+    solution = paired.result
+    assert solution.value.shape == (protocol.num_episodes,)
+    assert bool(torch.isfinite(solution.value).all())
+    detail = paired.detail()
+    detail.update(episodes=protocol.num_episodes, oracle_cpu_s=round(paired.subject.best_cpu, 4),
+                  oracle_s=round(paired.subject.best_wall, 4),
+                  figure=f"{paired.subject.best_wall:.2f} s ({paired.subject.best_cpu:.2f} CPU-s), {protocol.num_episodes} episodes")
+    record(benchmark, Measurement(
+        name=f"oracle_time[{env_id}]", group="oracle", value=round(paired.time_ratio(), 4),
+        direction="lower", unit="oracle time over reference DP time", tolerance=SPEED_TOLERANCE,
+        reference=DP_REFERENCE, detail=detail,
+    ))
+
+
+def test_cli_time(benchmark, tmp_path: Path) -> None:
+    """``offbench run`` of every baseline and the oracle, as a multiple of an interpreter start."""
+    benchmark.group = "cli"
+    algos = [entry.id for entry in algo_registry.entries() if not entry.learns]
+    runs: list[Path] = []
+
+    def run_cli() -> Path:
+        # A new results directory each round: a rerun into the same one would skip every cell.
+        out = tmp_path / f"round{len(runs)}"
+        runs.append(out)
+        command = [sys.executable, "-m", "offbench.cli", "run", "--env", CLI_ENV, "--algo", ",".join(algos),
+                   "--seeds", "0", "--out", str(out), "--quiet", *CLI_PROTOCOL]
+        subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
+        return out
+
+    # No warm-up round: every round is a new process anyway, and the best of three absorbs a
+    # first round slowed by a cold file cache.
+    paired = time_against_reference(benchmark, run_cli, run_startup_reference, rounds=CLI_ROUNDS, warmup=0)
+    episodes, _ = load_episodes(paired.result)
+    per_algo = episodes.groupby("algo").size()
+    assert sorted(per_algo.index) == sorted(algos)
+    assert set(per_algo) == {20 * 5}
+    detail = paired.detail()
+    detail.update(algos=algos, protocol=" ".join(CLI_PROTOCOL), cli_cpu_s=round(paired.subject.best_cpu, 3),
+                  cli_s=round(paired.subject.best_wall, 3),
+                  figure=f"{paired.subject.best_wall:.1f} s ({paired.subject.best_cpu:.1f} CPU-s), {len(algos)} policies, 100 episodes each")
+    record(benchmark, Measurement(
+        name=f"cli_time[{CLI_ENV}]", group="cli", value=round(paired.time_ratio(), 4),
+        direction="lower", unit="CLI time over interpreter start-up time", tolerance=CLI_TOLERANCE,
+        reference=STARTUP_REFERENCE, detail=detail,
+    ))
