@@ -264,3 +264,16 @@ def test_reference_loops_do_their_work(regression):
     dp = BackwardInductionReference(50, traces=5, horizon=8)
     values = dp.run()
     assert values.shape == (50,) and bool(values.isfinite().all())
+
+
+def test_partial_runs_judge_and_update_only_what_they_measured(regression, tmp_path, capsys):
+    compare, metrics = regression
+    base = _baseline_file(tmp_path / "baseline.json", compare,
+                          one=_entry(compare, metrics, "one", 1.0), two=_entry(compare, metrics, "two", 1.0))
+    run = _run_file(tmp_path / "run.json", _measurement(metrics, "one", 1.1))
+    assert _main(compare, run, "--baseline", base) == 1  # "two" is missing
+    assert "MISSING" in capsys.readouterr().out
+    assert _main(compare, run, "--baseline", base, "--partial") == 0
+    assert _main(compare, "--update", "--partial", run, "--baseline", base) == 0
+    data = json.loads(base.read_text())["metrics"]
+    assert data["one"]["value"] == pytest.approx(1.1) and data["two"]["value"] == 1.0

@@ -3,12 +3,14 @@
     python -m benchmarks.regression.compare RUN.json [RUN.json ...]           # judge (exit 1 on a regression)
     python -m benchmarks.regression.compare --update RUN.json [RUN.json ...]  # write them into the baseline
     python -m benchmarks.regression.compare RUN.json --markdown "$GITHUB_STEP_SUMMARY"
+    python -m benchmarks.regression.compare --partial RUN.json                # a pytest -k subset
 
 ``RUN.json`` files are pytest-benchmark's ``--benchmark-json`` output of ``test_speed.py`` or
 ``test_quality.py``. With several files (runs of the same benchmarks), each metric's value is the
 median over them and its range is shown.
 
-Verdicts: ``ok`` (within the tolerance), ``better`` (better than the baseline by more than the
+Verdicts: ``ok`` (within the tolerance), ``same`` (exactly the baseline's value, as a seeded
+score on the machine that measured it), ``better`` (better than the baseline by more than the
 tolerance: consider updating it), ``new`` (not in the baseline yet, e.g. a scenario added since),
 and the failures: ``REGRESSED`` (worse by more than the tolerance), ``MISSING`` (in the baseline,
 in a group that was run, but not measured), ``REFERENCE CHANGED`` / ``DIRECTION CHANGED`` (the
@@ -286,12 +288,20 @@ def _collect(runs: Sequence[Run]) -> dict[str, list[Measurement]]:
     return by_name
 
 
-def judge(runs: Sequence[Run], baseline: Baseline) -> list[Row]:
-    """Compare the runs' measurements with the baseline, one row per metric."""
+def judge(runs: Sequence[Run], baseline: Baseline, *, partial: bool = False) -> list[Row]:
+    """Compare the runs' measurements with the baseline, one row per metric.
+
+    Args:
+        runs: the runs (several: each metric's median).
+        baseline: the expectations.
+        partial: judge only what was measured (a ``-k`` subset), instead of also reporting the
+            baseline metrics of the measured groups that are missing.
+    """
     by_name = _collect(runs)
     groups = {m.group for ms in by_name.values() for m in ms}
+    expected = set() if partial else {n for n, e in baseline.metrics.items() if e.group in groups}
     rows = []
-    for name in sorted(set(by_name) | {n for n, e in baseline.metrics.items() if e.group in groups}):
+    for name in sorted(set(by_name) | expected):
         entry = baseline.metrics.get(name)
         measured = by_name.get(name)
         if measured is None:
@@ -314,7 +324,9 @@ def judge(runs: Sequence[Run], baseline: Baseline) -> list[Row]:
             worst = entry.tolerance.limit(entry.value, entry.direction)
             best = entry.tolerance.better_limit(entry.value, entry.direction)
             higher = entry.direction == "higher"
-            if (now < worst) if higher else (now > worst):
+            if now == entry.value:
+                verdict = "same"
+            elif (now < worst) if higher else (now > worst):
                 verdict = "REGRESSED"
             elif (now > best) if higher else (now < best):
                 verdict = "better"
@@ -324,8 +336,14 @@ def judge(runs: Sequence[Run], baseline: Baseline) -> list[Row]:
     return rows
 
 
-def update_baseline(runs: Sequence[Run], baseline: Baseline) -> tuple[Baseline, list[str]]:
+def update_baseline(runs: Sequence[Run], baseline: Baseline, *, partial: bool = False) -> tuple[Baseline, list[str]]:
     """The baseline with the runs' values written in.
+
+    Args:
+        runs: the runs (several: each metric's median).
+        baseline: the baseline to update.
+        partial: keep the baseline metrics the runs did not measure (a ``-k`` subset) instead of
+            dropping those of the measured groups.
 
     Returns:
         The new baseline and the names of the metrics it dropped (in a measured group, but no
@@ -333,15 +351,15 @@ def update_baseline(runs: Sequence[Run], baseline: Baseline) -> tuple[Baseline, 
     """
     by_name = _collect(runs)
     groups = {m.group for ms in by_name.values() for m in ms}
-    dropped = sorted(n for n, e in baseline.metrics.items() if e.group in groups and n not in by_name)
-    metrics = {n: e for n, e in baseline.metrics.items() if e.group not in groups}
+    dropped = [] if partial else sorted(n for n, e in baseline.metrics.items() if e.group in groups and n not in by_name)
+    metrics = {n: e for n, e in baseline.metrics.items() if n not in by_name and n not in dropped}
     loads: dict[str, list[float]] = {}
     for name, measured in by_name.items():
         values = [m.value for m in measured]
         last = measured[-1]
         old = baseline.metrics.get(name)
         metrics[name] = BaselineEntry(
-            name=name, group=last.group, value=round(statistics.median(values), 4), direction=last.direction,
+            name=name, group=last.group, value=statistics.median(values), direction=last.direction,
             tolerance=old.tolerance if old is not None else last.tolerance, unit=last.unit,
             reference=last.reference,
             measured={"runs": len(values), "min": min(values), "max": max(values)},
@@ -410,8 +428,9 @@ def format_markdown(rows: Sequence[Row]) -> str:
     return "\n".join(lines)
 
 
-def _update_command(paths: Sequence[str]) -> str:
-    return "python -m benchmarks.regression.compare --update " + " ".join(str(p) for p in paths)
+def _update_command(paths: Sequence[str], partial: bool) -> str:
+    flags = "--update --partial " if partial else "--update "
+    return "python -m benchmarks.regression.compare " + flags + " ".join(str(p) for p in paths)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -423,6 +442,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--baseline", default=str(BASELINE_PATH), help="baseline file (default: the committed one)")
     parser.add_argument("--update", action="store_true", help="write the runs' values into the baseline")
     parser.add_argument("--markdown", metavar="FILE", help="also append the table as Markdown (e.g. $GITHUB_STEP_SUMMARY)")
+    parser.add_argument("--partial", action="store_true",
+                        help="the runs measured a subset (pytest -k): judge or update only what they measured")
     return parser
 
 
@@ -434,15 +455,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         runs = read_runs(args.runs)
         baseline = Baseline.read(baseline_path)
         if args.update:
-            baseline, dropped = update_baseline(runs, baseline)
+            baseline, dropped = update_baseline(runs, baseline, partial=args.partial)
             atomic_write_json(baseline_path, baseline.to_dict())
-            rows = judge(runs, baseline)
+            rows = judge(runs, baseline, partial=True)
             print(format_table(rows))
             for name in dropped:
                 print(f"dropped {name}: no longer measured")
             print(f"\nwrote {len(rows)} metrics of group(s) {', '.join(sorted({r.group for r in rows}))} into {baseline_path}")
             return 0
-        rows = judge(runs, baseline)
+        rows = judge(runs, baseline, partial=args.partial)
     except CompareError as exc:
         print(f"compare: error: {exc}", file=sys.stderr)
         return 2
@@ -456,13 +477,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("passed; some metrics are new or better than the baseline")
     else:
         print("passed")
-    print(f"to accept these figures as the new baseline: {_update_command(args.runs)}")
+    print(f"to accept these figures as the new baseline: {_update_command(args.runs, args.partial)}")
     if args.markdown:
         status = "failed" if failed else "passed"
         text = (
             f"### Regression benchmarks: {status}\n\n{format_markdown(rows)}\n\n"
             f"Ratios to reference loops timed in the same run (docs/ci.md). "
-            f"To accept these figures: `{_update_command(args.runs)}`\n"
+            f"To accept these figures: `{_update_command(args.runs, args.partial)}`\n"
         )
         target = Path(args.markdown)
         try:

@@ -4,12 +4,14 @@
     python -m benchmarks.regression.compare .benchmarks/slow.json
 
 Every learning algorithm of the registry is trained on Faces-v0 with seed 0 and the default
-benchmark's quick budget (250,000 frames), exactly as ``offbench run --quick`` does, and evaluated
-on the paper's protocol (2,000 paired episodes). ``quality_score[<algo>]`` is its mean normalised
-score. Training is seeded, so on one machine the score is the same on every run; another machine
-(other float rounding, other library builds) can train a different policy from the same seed, which
-is what the tolerances allow for. pytest-benchmark's time of each cell (training and evaluation)
-is shown, not judged: it depends on the machine's load, the frame budget does not.
+benchmark's quick budget (250,000 frames), as ``offbench run --quick`` does, and evaluated on the
+paper's protocol (2,000 paired episodes); ``quality_score[<algo>]`` is its mean normalised score.
+The time limit is raised (``--time-limit 3600``) so that only the frame budget ends training.
+Training is seeded, so on one machine the score is the same on every run (the compare table then
+says ``same``); another machine (other float rounding, other library builds) can train a
+different policy from the same seed, which is what the tolerances allow for. pytest-benchmark's
+time of each cell (training and evaluation) is shown, not judged: it depends on the machine's
+load, the frame budget does not.
 """
 
 from __future__ import annotations
@@ -28,6 +30,10 @@ from .metrics import Measurement, Tolerance
 
 QUALITY_ENV = "Faces-v0"
 QUALITY_SEED = 0
+#: Training seconds allowed, far above what the quick budget needs (dqn, the slowest learner,
+#: took about 500 s on a 2-core machine shared with eight other jobs): the learners' own 600 s cap
+#: could otherwise cut a run short on a busy machine, and the score would then depend on the load.
+TIME_LIMIT = 3600.0
 #: Default tolerance of a new learner's baseline entry (docs/ci.md explains per-learner choices).
 SCORE_TOLERANCE = Tolerance(absolute=0.1)
 
@@ -48,20 +54,20 @@ def test_quick_score(benchmark, algo: str, results_dir: Path) -> None:
     load_before = load_average()
     result = benchmark.pedantic(
         offbench.run,
-        kwargs=dict(envs=[QUALITY_ENV], algos=[algo], seeds=[QUALITY_SEED], quick=True, out=results_dir),
+        kwargs=dict(envs=[QUALITY_ENV], algos=[algo], seeds=[QUALITY_SEED], quick=True, time_limit=TIME_LIMIT,
+                    out=results_dir),
         rounds=1, iterations=1,
     )
     assert result.ok, [o.error for o in result.failed]
     outcome = next(o for o in result.outcomes if o.cell.algo == algo)
     run = read_run(outcome.run_dir)
     train, budget = run["train"], run["train_budget"]
-    assert budget["name"] == "quick" and budget["frames"] == QUICK_TRAIN["frames"]
+    assert budget["frames"] == QUICK_TRAIN["frames"]
     # Training stops at its time limit only once the limit has passed; a run cut short that way
     # would score what this machine managed to train, not what the frame budget gives.
-    limit = budget["time_limit"]
-    assert limit is None or train["seconds"] < limit, (
-        f"{algo} hit its {limit} s time limit after {train['frames']} frames: this machine is too slow or "
-        "too loaded for a frame-budget score"
+    assert train["seconds"] < TIME_LIMIT, (
+        f"{algo} hit the {TIME_LIMIT:.0f} s time limit after {train['frames']} frames: the score would "
+        "depend on this machine's speed"
     )
     table = offbench.summary(result.episodes)
     row = table[table["algo"] == algo].iloc[0]

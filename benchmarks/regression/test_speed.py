@@ -60,8 +60,8 @@ CLI_PROTOCOL = ("--num-traces", "20", "--trials", "1")
 CLI_ENV = "Faces-v0"
 
 #: Default tolerances of new baseline entries (docs/ci.md explains the choice).
-SPEED_TOLERANCE = Tolerance(relative=0.6)
-CLI_TOLERANCE = Tolerance(relative=0.6)
+SPEED_TOLERANCE = Tolerance(relative=0.5)
+CLI_TOLERANCE = Tolerance(relative=0.5)
 
 
 @pytest.mark.parametrize("env_id", env_registry.ids())
