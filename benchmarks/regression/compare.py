@@ -406,7 +406,7 @@ def _cells(row: Row) -> list[str]:
     return [row.name, now, _number(base.value) if base else "-", tolerance, better, row.verdict, row.figure]
 
 
-_HEADER = ["metric", "now", "baseline", "tolerance", "better", "verdict", "absolute now"]
+_HEADER = ["metric", "now", "baseline", "tolerance", "better", "verdict", "absolute (last run)"]
 
 
 def format_table(rows: Sequence[Row]) -> str:
