@@ -2,12 +2,15 @@
 
 The paper's architecture: separate actor and critic, each LSTM(64) -> FC(256) -> head (softmax
 over the 4 actions, with masked actions at probability 0; a linear value), RMSprop, gradient-norm
-clip 40, gamma 0.99. The ``paper`` preset also takes its learning rates (actor 1e-4, critic 5e-5),
-its minibatch of 20 envs and plain n-step returns; the default is tuned to learn in minutes on two
-CPU cores (see ``configs/a2c-lstm.toml``). run.json records which one a result used.
+clip 40, gamma 0.99. The ``paper`` preset takes exactly that, with the paper's learning rates
+(actor 1e-4, critic 5e-5), its minibatch of 20 envs and plain n-step returns. The default preset,
+``tuned``, keeps the algorithm and changes the sizes so that it learns in a minute on one CPU core:
+many envs per batch cut into a few minibatches along the env dimension (one pass, as in TorchRL's
+A2C example), GAE, and a narrower FC layer (see ``configs/a2c-lstm.toml``). run.json records which
+one a result used.
 
 Reads top to bottom: make the models from the env's specs, make the collector, the advantage
-module, the loss and the optimiser, then one loop of collect -> advantage -> update ->
+module, the loss and the optimiser, then one loop of collect -> advantage -> minibatch updates ->
 ``collector.update_policy_weights_()`` -> log.
 """
 
@@ -17,7 +20,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.envs import RewardSum
 from torchrl.modules import set_recurrent_mode
@@ -27,52 +29,19 @@ from torchrl.objectives.value import GAE
 from ..registry import AlgoEntry, BuildContext
 from .common import (
     TrainLog,
-    finished_mean_return,
+    env_minibatches,
     frames_budget,
+    learner_options,
     load_algo_config,
-    logits_module,
-    lstm_trunk,
-    masked_actor,
-    mlp,
     recurrent_env,
     save_weights,
     train_collector,
     train_env,
+    weights_loader,
 )
+from .models import RecurrentActorCritic
 
-__all__ = ["RecurrentActorCritic", "A2C_LSTM", "train_a2c"]
-
-
-class RecurrentActorCritic(TensorDictModuleBase):
-    """Separate LSTM actor and LSTM critic; acting runs the actor only.
-
-    Args:
-        env: the env (models are sized from its specs).
-        lstm_hidden: LSTM width (64 in the paper).
-        fc_hidden: width of the layer after the LSTM (256 in the paper).
-    """
-
-    def __init__(self, env: Any, lstm_hidden: int = 64, fc_hidden: int = 256) -> None:
-        super().__init__()
-        self.actor = masked_actor(
-            TensorDictSequential(
-                lstm_trunk(env, lstm_hidden, "actor", "actor_embed"),
-                logits_module("actor_embed", lstm_hidden, (fc_hidden,)),
-            )
-        )
-        self.critic = TensorDictSequential(
-            lstm_trunk(env, lstm_hidden, "critic", "critic_embed"),
-            TensorDictModule(mlp(lstm_hidden, (fc_hidden,), 1), in_keys=["critic_embed"], out_keys=["state_value"]),
-        )
-        self.in_keys = self.actor.in_keys
-        self.out_keys = self.actor.out_keys
-
-    def forward(self, tensordict):
-        return self.actor(tensordict)
-
-    def collector_policy(self) -> TensorDictSequential:
-        """Actor and critic together, so the critic's hidden state is recorded while collecting."""
-        return TensorDictSequential(self.actor, self.critic)
+__all__ = ["A2C_LSTM", "train_a2c"]
 
 
 def build(ctx: BuildContext) -> RecurrentActorCritic:
@@ -85,15 +54,24 @@ def wrap_env(env: Any, policy: RecurrentActorCritic):
     return recurrent_env(env, policy.collector_policy())
 
 
+def standardized(advantage: torch.Tensor) -> torch.Tensor:
+    """Advantages with mean 0 and standard deviation 1 over a minibatch."""
+    return (advantage - advantage.mean()) / (advantage.std() + 1e-8)
+
+
 def train_a2c(ctx: BuildContext, policy: RecurrentActorCritic, run_dir: Path) -> dict[str, Any]:
     """Train ``policy`` in place on the train split; writes train.csv and policy.pt."""
     cfg = ctx.config
+    num_envs = int(cfg["num_envs"])
     env = wrap_env(train_env(ctx, cfg), policy).append_transform(RewardSum())
-    frames_per_batch = int(cfg["num_envs"]) * int(cfg["rollout"])
     total_frames = frames_budget(cfg)
-    collector = train_collector(env, policy.collector_policy(), frames_per_batch, total_frames)
-    # An LSTM critic cannot be vmapped over the batch: GAE runs it as a recurrent module.
-    advantage = GAE(gamma=cfg["gamma"], lmbda=cfg["lmbda"], value_network=policy.critic, deactivate_vmap=True)
+    collector = train_collector(env, policy.collector_policy(), num_envs * int(cfg["rollout"]), total_frames)
+    # An LSTM critic cannot be vmapped over the batch. shifted=True evaluates it once over each
+    # row plus its last next-observation (every Faces episode ends by termination, so no step needs
+    # a separate next value).
+    advantage = GAE(
+        gamma=cfg["gamma"], lmbda=cfg["lmbda"], value_network=policy.critic, deactivate_vmap=True, shifted=True
+    )
     loss = A2CLoss(
         actor_network=policy.actor,
         critic_network=policy.critic,
@@ -102,50 +80,54 @@ def train_a2c(ctx: BuildContext, policy: RecurrentActorCritic, run_dir: Path) ->
         loss_critic_type="l2",
         functional=False,
     )
-    optimizer = torch.optim.RMSprop(
-        [
-            {"params": policy.actor.parameters(), "lr": cfg["actor_lr"]},
-            {"params": policy.critic.parameters(), "lr": cfg["critic_lr"]},
-        ],
-        alpha=0.99,
-        eps=1e-5,
+    groups = [
+        {"params": policy.actor.parameters(), "lr": cfg["actor_lr"]},
+        {"params": policy.critic.parameters(), "lr": cfg["critic_lr"]},
+    ]
+    # The paper's RMSprop; torch's starts its square average at 0, so its first steps are ten
+    # times the learning rate, which the tuned preset avoids with Adam's bias correction.
+    optimizer = (
+        torch.optim.RMSprop(groups, alpha=0.99, eps=1e-5)
+        if cfg["optimizer"] == "rmsprop"
+        else torch.optim.Adam(groups, eps=1e-5)
     )
-    log = TrainLog(run_dir, total_frames, progress=ctx.progress)
-    time_limit = cfg.get("time_limit")
-    frames = 0
+    log = TrainLog(run_dir, total_frames, time_limit=cfg.get("time_limit"), return_window=num_envs,
+                   progress=ctx.progress)
+    generator = torch.Generator().manual_seed(int(ctx.seed))
     try:
         for batch in collector:
-            frames += batch.numel()
-            mean_return = finished_mean_return(batch)
-            # The critic ran while collecting only to record its hidden states; GAE recomputes values.
-            batch = batch.exclude("state_value", "critic_embed")
+            log.episodes(batch)
+            # The critic's LSTM ran while collecting only to record its hidden states.
+            batch = batch.exclude("critic_embed")
             # Learn on scaled rewards (returns of hundreds make the critic slow to fit).
             batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg["reward_scale"])
             # Batches stay [envs, time]: the LSTMs run over each env's sequence, reset at is_init.
             with set_recurrent_mode(True):
                 with torch.no_grad():
                     advantage(batch)
-                terms = loss(batch)
-            total = terms["loss_objective"] + terms["loss_critic"] + terms["loss_entropy"]
-            optimizer.zero_grad()
-            total.backward()
-            grad_norm = nn.utils.clip_grad_norm_(policy.parameters(), cfg["max_grad_norm"])
-            optimizer.step()
+                for envs in env_minibatches(num_envs, int(cfg["minibatches"]), generator):
+                    minibatch = batch[envs]
+                    if cfg["normalize_advantage"]:
+                        minibatch.set("advantage", standardized(minibatch.get("advantage")))
+                    terms = loss(minibatch)
+                    total = terms["loss_objective"] + terms["loss_critic"] + terms["loss_entropy"]
+                    optimizer.zero_grad()
+                    total.backward()
+                    grad_norm = nn.utils.clip_grad_norm_(policy.parameters(), cfg["max_grad_norm"])
+                    optimizer.step()
             collector.update_policy_weights_()
             log.log(
-                frames,
-                mean_return,
                 loss_objective=terms["loss_objective"].item(),
                 loss_critic=terms["loss_critic"].item(),
                 entropy=terms["entropy"].item(),
                 grad_norm=float(grad_norm),
             )
-            if time_limit is not None and log.elapsed >= float(time_limit):
+            if log.out_of_time():
                 break
     finally:
         collector.shutdown()
         summary = log.close()
-    save_weights(policy, run_dir, {"algo": "a2c-lstm", "config": dict(cfg)})
+    save_weights(policy, run_dir, "a2c-lstm", cfg)
     return summary
 
 
@@ -153,11 +135,14 @@ _DEFAULTS, _ENV_DEFAULTS, _PRESETS = load_algo_config("a2c-lstm")
 
 A2C_LSTM = AlgoEntry(
     id="a2c-lstm",
-    description="the paper's A2C: LSTM(64)-FC(256) actor and critic, RMSprop (preset 'paper' or tuned default)",
+    description="the paper's A2C: LSTM actor and critic, RMSprop (preset 'paper': LSTM(64)-FC(256); default 'tuned')",
     build=build,
     train=train_a2c,
     wrap_env=wrap_env,
+    load=weights_loader("a2c-lstm"),
+    splits=("train",),
     defaults=_DEFAULTS,
     env_defaults=_ENV_DEFAULTS,
     presets=_PRESETS,
+    options=learner_options(_DEFAULTS),
 )

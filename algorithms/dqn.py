@@ -24,16 +24,29 @@ from torchrl.objectives import DQNLoss, SoftUpdate
 from ..registry import AlgoEntry, BuildContext
 from .common import (
     TrainLog,
-    finished_mean_return,
     frames_budget,
+    learner_options,
     load_algo_config,
-    mlp,
     save_weights,
     train_collector,
     train_env,
+    weights_loader,
 )
+from .models import N_ACTIONS, mlp, observation_size
 
 __all__ = ["QPolicy", "DQN", "train_dqn"]
+
+#: What a transition needs for the double-DQN target; the rest of a batch stays out of the buffer.
+TRANSITION_KEYS = (
+    "observation",
+    "action_mask",
+    "action",
+    ("next", "observation"),
+    ("next", "action_mask"),
+    ("next", "reward"),
+    ("next", "done"),
+    ("next", "terminated"),
+)
 
 
 class QPolicy(TensorDictModuleBase):
@@ -46,9 +59,7 @@ class QPolicy(TensorDictModuleBase):
 
     def __init__(self, env: Any, hidden: tuple[int, ...] = (128, 128)) -> None:
         super().__init__()
-        n_obs = env.observation_spec["observation"].shape[-1]
-        net = mlp(n_obs, hidden, 4, activation=nn.ReLU)
-        nn.init.orthogonal_(net[-1].weight, gain=1.0)
+        net = mlp(observation_size(env), hidden, N_ACTIONS, activation=nn.ReLU, head_gain=1.0)
         self.qnet = QValueActor(
             net,
             in_keys=["observation"],
@@ -74,42 +85,44 @@ def train_dqn(ctx: BuildContext, policy: QPolicy, run_dir: Path) -> dict[str, An
     env = TransformedEnv(train_env(ctx, cfg), RewardSum())
     total_frames = frames_budget(cfg)
     frames_per_batch = int(cfg["num_envs"]) * int(cfg["rollout"])
+    # Epsilon anneals once per batch (EGreedyModule.step costs a loop iteration per frame).
     explore = EGreedyModule(
         env.action_spec_unbatched,
         eps_init=cfg["eps_init"],
         eps_end=cfg["eps_end"],
-        annealing_num_steps=int(cfg["eps_frames"]),
+        annealing_num_steps=max(1, int(cfg["eps_frames"]) // frames_per_batch),
         action_mask_key="action_mask",
     )
+    # Random frames come in whole batches (the collector would round them up anyway).
+    init_random_frames = -(-int(cfg["init_random_frames"]) // frames_per_batch) * frames_per_batch
     collector = train_collector(
         env,
         TensorDictSequential(policy.qnet, explore),
         frames_per_batch,
         total_frames,
-        init_random_frames=int(cfg["init_random_frames"]),
+        init_random_frames=init_random_frames,
     )
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(int(cfg["buffer_size"])),
         sampler=RandomSampler(),
         batch_size=int(cfg["batch_size"]),
     )
-    loss = DQNLoss(policy.qnet, delay_value=True, double_dqn=True, loss_function="smooth_l1", action_space=env.action_spec_unbatched)
+    loss = DQNLoss(policy.qnet, delay_value=True, double_dqn=True, loss_function="smooth_l1",
+                   action_space=env.action_spec_unbatched)
     loss.make_value_estimator(gamma=cfg["gamma"])
     target = SoftUpdate(loss, tau=cfg["target_tau"])
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg["lr"])
-    log = TrainLog(run_dir, total_frames, progress=ctx.progress)
-    time_limit = cfg.get("time_limit")
-    frames = 0
-    updates_per_batch = max(1, int(frames_per_batch * cfg["updates_per_frame"]))
+    log = TrainLog(run_dir, total_frames, time_limit=cfg.get("time_limit"), return_window=int(cfg["num_envs"]),
+                   progress=ctx.progress)
+    updates_per_batch = max(1, round(frames_per_batch * cfg["updates_per_frame"]))
     value = torch.tensor(0.0)
     try:
         for batch in collector:
-            frames += batch.numel()
-            mean_return = finished_mean_return(batch)
+            frames = log.episodes(batch)
             batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg["reward_scale"])
-            buffer.extend(batch.reshape(-1).select("observation", "action_mask", "action", "next"))
-            explore.step(batch.numel())
-            if frames >= int(cfg["init_random_frames"]):
+            buffer.extend(batch.select(*TRANSITION_KEYS).reshape(-1))
+            explore.step()
+            if frames >= init_random_frames:
                 for _ in range(updates_per_batch):
                     terms = loss(buffer.sample())
                     value = terms["loss"]
@@ -117,15 +130,16 @@ def train_dqn(ctx: BuildContext, policy: QPolicy, run_dir: Path) -> dict[str, An
                     value.backward()
                     nn.utils.clip_grad_norm_(loss.parameters(), cfg["max_grad_norm"])
                     optimizer.step()
-                    target.step()
+                # One soft update per batch: target_tau is the rate per batch of updates.
+                target.step()
             collector.update_policy_weights_()
-            log.log(frames, mean_return, loss=value.item(), epsilon=float(explore.eps))
-            if time_limit is not None and log.elapsed >= float(time_limit):
+            log.log(loss=value.item(), epsilon=float(explore.eps))
+            if log.out_of_time():
                 break
     finally:
         collector.shutdown()
         summary = log.close()
-    save_weights(policy, run_dir, {"algo": "dqn", "config": dict(cfg)})
+    save_weights(policy, run_dir, "dqn", cfg)
     return summary
 
 
@@ -136,7 +150,10 @@ DQN = AlgoEntry(
     description="double DQN with a target network, replay buffer and masked epsilon-greedy",
     build=build,
     train=train_dqn,
+    load=weights_loader("dqn"),
+    splits=("train",),
     defaults=_DEFAULTS,
     env_defaults=_ENV_DEFAULTS,
     presets=_PRESETS,
+    options=learner_options(_DEFAULTS),
 )

@@ -4,6 +4,7 @@ Reads top to bottom: make the models from the env's specs, the collector, the ad
 the loss and the optimiser, then one loop of collect -> advantage -> epochs of minibatch updates
 -> ``collector.update_policy_weights_()`` -> log. Minibatches are whole env sequences
 (``[envs, time]`` slices along the env dimension), so LSTM updates see the episodes in order.
+Advantages are computed once per batch, before the first epoch, as in the PPO paper.
 """
 
 from __future__ import annotations
@@ -12,55 +13,28 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torchrl.envs import RewardSum, TransformedEnv
-from torchrl.modules import ValueOperator, set_recurrent_mode
+from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from ..registry import AlgoEntry, BuildContext
-from .a2c_lstm import RecurrentActorCritic
 from .common import (
     TrainLog,
-    finished_mean_return,
+    env_minibatches,
     frames_budget,
+    learner_options,
     load_algo_config,
-    masked_actor,
-    mlp,
     recurrent_env,
     save_weights,
     train_collector,
     train_env,
+    weights_loader,
 )
+from .models import MLPActorCritic, RecurrentActorCritic
 
-__all__ = ["MLPActorCritic", "PPO", "PPO_LSTM", "train_ppo"]
-
-
-class MLPActorCritic(TensorDictModuleBase):
-    """MLP actor (masked categorical) and MLP critic over ``"observation"``; acting runs the actor.
-
-    Args:
-        env: the env (models are sized from its specs).
-        hidden: widths of the hidden layers.
-    """
-
-    def __init__(self, env: Any, hidden: tuple[int, ...] = (128, 128)) -> None:
-        super().__init__()
-        n_obs = env.observation_spec["observation"].shape[-1]
-        self.actor = masked_actor(
-            TensorDictModule(mlp(n_obs, hidden, 4), in_keys=["observation"], out_keys=["logits"])
-        )
-        self.critic = ValueOperator(mlp(n_obs, hidden, 1), in_keys=["observation"])
-        self.in_keys = self.actor.in_keys
-        self.out_keys = self.actor.out_keys
-
-    def forward(self, tensordict):
-        return self.actor(tensordict)
-
-    def collector_policy(self) -> TensorDictModuleBase:
-        """The module the collector runs (the actor: an MLP critic keeps no state)."""
-        return self.actor
+__all__ = ["PPO", "PPO_LSTM", "train_ppo"]
 
 
 def _build_mlp(ctx: BuildContext) -> MLPActorCritic:
@@ -78,16 +52,16 @@ def _wrap_lstm(env: Any, policy: RecurrentActorCritic):
 def train_ppo(ctx: BuildContext, policy: MLPActorCritic | RecurrentActorCritic, run_dir: Path) -> dict[str, Any]:
     """Train ``policy`` in place on the train split; writes train.csv and policy.pt."""
     cfg = ctx.config
-    recurrent = isinstance(policy, RecurrentActorCritic)
+    recurrent = policy.recurrent
+    num_envs = int(cfg["num_envs"])
     env = train_env(ctx, cfg)
     env = _wrap_lstm(env, policy) if recurrent else TransformedEnv(env)
     env.append_transform(RewardSum())
-    num_envs = int(cfg["num_envs"])
-    frames_per_batch = num_envs * int(cfg["rollout"])
     total_frames = frames_budget(cfg)
-    collector = train_collector(env, policy.collector_policy(), frames_per_batch, total_frames)
+    collector = train_collector(env, policy.collector_policy(), num_envs * int(cfg["rollout"]), total_frames)
+    # One critic call per row (plus its last next-observation): Faces episodes end by termination.
     advantage = GAE(
-        gamma=cfg["gamma"], lmbda=cfg["lmbda"], value_network=policy.critic, deactivate_vmap=recurrent
+        gamma=cfg["gamma"], lmbda=cfg["lmbda"], value_network=policy.critic, deactivate_vmap=recurrent, shifted=True
     )
     loss = ClipPPOLoss(
         actor_network=policy.actor,
@@ -99,26 +73,20 @@ def train_ppo(ctx: BuildContext, policy: MLPActorCritic | RecurrentActorCritic, 
         loss_critic_type="l2",
     )
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg["lr"], eps=1e-5)
-    log = TrainLog(run_dir, total_frames, progress=ctx.progress)
+    log = TrainLog(run_dir, total_frames, time_limit=cfg.get("time_limit"), return_window=num_envs,
+                   progress=ctx.progress)
     generator = torch.Generator().manual_seed(int(ctx.seed))
-    minibatch_envs = max(1, num_envs // int(cfg["minibatches"]))
-    time_limit = cfg.get("time_limit")
-    frames = 0
     try:
         for batch in collector:
-            frames += batch.numel()
-            mean_return = finished_mean_return(batch)
-            batch = batch.exclude("state_value", "critic_embed")
+            log.episodes(batch)
+            batch = batch.exclude("critic_embed")
             batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg["reward_scale"])
             with set_recurrent_mode(recurrent):
+                with torch.no_grad():
+                    advantage(batch)
                 for _ in range(int(cfg["epochs"])):
-                    # Fresh advantages each epoch: the critic moved during the previous one.
-                    with torch.no_grad():
-                        advantage(batch)
-                    order = torch.randperm(num_envs, generator=generator)
-                    for start in range(0, num_envs, minibatch_envs):
-                        sub = batch[order[start : start + minibatch_envs]]
-                        terms = loss(sub)
+                    for envs in env_minibatches(num_envs, int(cfg["minibatches"]), generator):
+                        terms = loss(batch[envs])
                         total = terms["loss_objective"] + terms["loss_critic"] + terms["loss_entropy"]
                         optimizer.zero_grad()
                         total.backward()
@@ -126,19 +94,17 @@ def train_ppo(ctx: BuildContext, policy: MLPActorCritic | RecurrentActorCritic, 
                         optimizer.step()
             collector.update_policy_weights_()
             log.log(
-                frames,
-                mean_return,
                 loss_objective=terms["loss_objective"].item(),
                 loss_critic=terms["loss_critic"].item(),
                 entropy=terms["entropy"].item(),
                 grad_norm=float(grad_norm),
             )
-            if time_limit is not None and log.elapsed >= float(time_limit):
+            if log.out_of_time():
                 break
     finally:
         collector.shutdown()
         summary = log.close()
-    save_weights(policy, run_dir, {"algo": "ppo-lstm" if recurrent else "ppo", "config": dict(cfg)})
+    save_weights(policy, run_dir, "ppo-lstm" if recurrent else "ppo", cfg)
     return summary
 
 
@@ -150,17 +116,23 @@ PPO = AlgoEntry(
     description="PPO (clipped) with MLP actor and critic, Adam, GAE",
     build=_build_mlp,
     train=train_ppo,
+    load=weights_loader("ppo"),
+    splits=("train",),
     defaults=_MLP_DEFAULTS,
     env_defaults=_MLP_ENV,
     presets=_MLP_PRESETS,
+    options=learner_options(_MLP_DEFAULTS),
 )
 PPO_LSTM = AlgoEntry(
     id="ppo-lstm",
-    description="PPO (clipped) with LSTM(64)-FC(256) actor and critic, whole-sequence minibatches",
+    description="PPO (clipped) with LSTM actor and critic, whole-sequence minibatches",
     build=_build_lstm,
     train=train_ppo,
     wrap_env=_wrap_lstm,
+    load=weights_loader("ppo-lstm"),
+    splits=("train",),
     defaults=_LSTM_DEFAULTS,
     env_defaults=_LSTM_ENV,
     presets=_LSTM_PRESETS,
+    options=learner_options(_LSTM_DEFAULTS),
 )

@@ -307,12 +307,10 @@ def reevaluate(run_dir: str | Path):
     torch.manual_seed(cell.seed)
     with cell_threads():
         policy = entry.build(ctx)
-    if entry.learns:
-        from .algorithms.common import WEIGHTS_FILE, load_weights
-
-        if not (run_dir / WEIGHTS_FILE).exists():
-            raise ValueError(f"{run_dir} has no {WEIGHTS_FILE} to evaluate")
-        load_weights(policy, run_dir)
+    if entry.load is not None:
+        entry.load(policy, run_dir)
+    elif entry.learns:
+        raise ValueError(f"{cell.algo} has no load hook: its trained weights cannot be loaded again")
     import pandas as pd
 
     with cell_threads():

@@ -1,8 +1,12 @@
-"""Learning algorithms: tiny real training runs, determinism, weights round trip, masks, LSTM state."""
+"""Learning algorithms: tiny real training runs on every registered env, determinism, weights files,
+option declarations, masks and recurrent state. Every test iterates over the registry's learners."""
 
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pandas as pd
@@ -11,68 +15,240 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import offbench
-from offbench.algorithms.a2c_lstm import RecurrentActorCritic, wrap_env
+from offbench.algorithms.common import WEIGHTS_FILE, env_minibatches, frames_budget
 from offbench.evaluation import EvalProtocol
+from offbench.options import OptionError, validate_options
 from offbench.pipeline import Cell, reevaluate, resolve_algo_config, run_cell
-from offbench.registry import algo_registry
+from offbench.registry import algo_registry, env_registry
 
-LEARNERS = ["a2c-lstm", "ppo", "ppo-lstm", "dqn"]
+LEARNERS = [e.id for e in algo_registry.entries() if e.learns]
+RECURRENT = [e.id for e in algo_registry.entries() if e.learns and e.wrap_env is not None]
+ENVS = env_registry.ids()
 TINY_PROTOCOL = EvalProtocol(num_traces=4, budget_fracs=(0.2, 1.0), trials=1)
 
 
 def tiny(algo: str) -> dict:
-    """Options that shrink an algorithm to a few small batches (a real, short training run)."""
-    options = {"frames": 1280, "num_envs": 8, "rollout": 80, "time_limit": None}
-    if algo == "dqn":
-        options.update(rollout=16, init_random_frames=256, batch_size=32, buffer_size=5000)
-    if algo.startswith("ppo"):
-        options.update(epochs=2, minibatches=2)
+    """Options that shrink a learner to a few small batches (a real, short training run)."""
+    entry = algo_registry.get(algo)
+    options = {"frames": 1280, "num_envs": 8, "rollout": 40, "time_limit": None}
+    if "minibatches" in entry.defaults:
+        options["minibatches"] = 2
+    if "epochs" in entry.defaults:
+        options["epochs"] = 2
+    if "batch_size" in entry.defaults:
+        options.update(rollout=16, init_random_frames=256, batch_size=32, buffer_size=5000, updates_per_frame=0.05)
     return options
 
 
-def test_learners_are_registered_with_configs():
-    for algo in LEARNERS:
-        entry = algo_registry.get(algo)
-        assert entry.learns
-        config = resolve_algo_config(entry, {}, "Faces-v0")
-        assert config["frames"] > 0 and config["time_limit"] == 600
-    paper = resolve_algo_config(algo_registry.get("a2c-lstm"), {"preset": "paper"}, "Faces-v0")
-    assert (paper["actor_lr"], paper["critic_lr"], paper["max_grad_norm"], paper["gamma"]) == (1e-4, 5e-5, 40.0, 0.99)
-    with pytest.raises(ValueError, match="no preset 'fast'"):
-        resolve_algo_config(algo_registry.get("a2c-lstm"), {"preset": "fast"}, "Faces-v0")
+def tiny_cell(algo: str, env_id: str, seed: int = 0) -> Cell:
+    return Cell(env_id, algo, seed=seed, algo_options=tiny(algo), protocol=TINY_PROTOCOL)
+
+
+def test_the_registry_has_the_four_learners():
+    assert {"a2c-lstm", "ppo", "ppo-lstm", "dqn"} <= set(LEARNERS)
+    assert {"a2c-lstm", "ppo-lstm"} <= set(RECURRENT)
 
 
 @pytest.mark.parametrize("algo", LEARNERS)
-@pytest.mark.parametrize("env_id", ["Faces-v0", "Faces-Staged-v0"])
-def test_tiny_training_run_and_weights_round_trip(tmp_path, algo, env_id):
-    outcome = run_cell(Cell(env_id, algo, seed=0, algo_options=tiny(algo), protocol=TINY_PROTOCOL), tmp_path)
-    assert outcome.status == "ok", outcome.error
-    run = json.loads((outcome.run_dir / "run.json").read_text())
+def test_learner_entries_declare_splits_load_and_valid_configs(algo):
+    entry = algo_registry.get(algo)
+    assert entry.splits == ("train",) and entry.load is not None
+    schema = entry.option_schema()
+    # Defaults, every per-env override and every preset fit the declared options.
+    validate_options(schema, entry.defaults, algo)
+    for env_id, values in entry.env_defaults.items():
+        validate_options(schema, values, f"{algo} on {env_id}")
+    for name, values in entry.presets.items():
+        validate_options(schema, values, f"{algo} preset {name}")
+    config = resolve_algo_config(entry, {}, "Faces-v0")
+    assert config["frames"] > 0 and config["time_limit"] > 0
+    assert frames_budget(config) % (config["num_envs"] * config["rollout"]) == 0
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [("gamma", 1.5, "in \\[0, 1\\]"), ("lmbda", -0.1, "in \\[0, 1\\]"), ("num_envs", 0, ">= 1"),
+     ("rollout", 0, ">= 1"), ("max_grad_norm", 0.0, "> 0"), ("reward_scale", 0.0, "> 0")],
+)
+@pytest.mark.parametrize("algo", LEARNERS)
+def test_learner_options_refuse_values_outside_their_range(algo, key, value, message):
+    entry = algo_registry.get(algo)
+    schema = entry.option_schema()
+    if key not in schema:
+        pytest.skip(f"{algo} has no option {key}")
+    with pytest.raises(OptionError, match=f"'{key}'.*{message}"):
+        validate_options(schema, {key: value}, algo)
+
+
+@pytest.mark.parametrize("algo", LEARNERS)
+def test_learning_rates_must_be_positive(algo):
+    schema = algo_registry.get(algo).option_schema()
+    for key in ("lr", "actor_lr", "critic_lr"):
+        if key in schema:
+            with pytest.raises(OptionError, match=f"'{key}'.*> 0"):
+                validate_options(schema, {key: 0.0}, algo)
+
+
+def test_the_paper_preset_is_the_papers_architecture_and_settings():
+    entry = algo_registry.get("a2c-lstm")
+    paper = resolve_algo_config(entry, {"preset": "paper"}, "Faces-v0")
+    assert (paper["actor_lr"], paper["critic_lr"], paper["max_grad_norm"], paper["gamma"]) == (1e-4, 5e-5, 40.0, 0.99)
+    assert (paper["lstm_hidden"], paper["fc_hidden"], paper["num_envs"], paper["lmbda"]) == (64, 256, 20, 1.0)
+    env = offbench.make_env("Faces-v0", num_envs=2, seed=0, split="test")
+    ctx = offbench.BuildContext(env_id="Faces-v0", env=env, seed=0, config=paper, make_env=None)
+    policy = entry.build(ctx)
+    shapes = {name: tuple(p.shape) for name, p in policy.actor.named_parameters()}
+    assert (256, 64) in shapes.values() and (4 * 64, 64) in shapes.values()  # FC(256) after LSTM(64)
+    with pytest.raises(ValueError, match="no preset 'fast'"):
+        resolve_algo_config(entry, {"preset": "fast"}, "Faces-v0")
+
+
+@pytest.mark.parametrize("algo", LEARNERS)
+@pytest.mark.parametrize("env_id", ENVS)
+def test_tiny_training_is_reproducible_and_its_weights_reevaluate_exactly(tmp_path, algo, env_id):
+    outcomes = [run_cell(tiny_cell(algo, env_id, seed=7), tmp_path / name) for name in ("a", "b")]
+    for outcome in outcomes:
+        assert outcome.status == "ok", outcome.error
+    run = json.loads((outcomes[0].run_dir / "run.json").read_text())
     assert run["train"]["frames"] >= 1280 and run["algo_config"]["num_envs"] == 8
-    curve = pd.read_csv(outcome.run_dir / "train.csv")
-    assert {"frames", "wall_time", "mean_return"} <= set(curve.columns) and curve["frames"].is_monotonic_increasing
-    assert (outcome.run_dir / "policy.pt").exists()
-    new, stored = reevaluate(outcome.run_dir)
+    assert run["train"]["time_limit_hit"] is False
+    curves = [pd.read_csv(o.run_dir / "train.csv") for o in outcomes]
+    assert {"frames", "wall_time", "mean_return"} <= set(curves[0].columns)
+    assert len(curves[0]) and curves[0]["frames"].is_monotonic_increasing
+    assert not curves[0]["mean_return"].isna().any()
+    pd.testing.assert_frame_equal(curves[0].drop(columns=["wall_time"]), curves[1].drop(columns=["wall_time"]))
+    tables = [pd.read_parquet(o.run_dir / "episodes.parquet") for o in outcomes]
+    pd.testing.assert_frame_equal(tables[0], tables[1])
+    new, stored = reevaluate(outcomes[0].run_dir)
     pd.testing.assert_frame_equal(new.reset_index(drop=True), stored.reset_index(drop=True))
 
 
-@pytest.mark.parametrize("algo", ["a2c-lstm", "dqn"])
-def test_training_is_reproducible(tmp_path, algo):
-    tables, curves = [], []
-    for name in ("a", "b"):
-        out = run_cell(Cell("Faces-v0", algo, seed=7, algo_options=tiny(algo), protocol=TINY_PROTOCOL), tmp_path / name)
-        assert out.status == "ok", out.error
-        curves.append(pd.read_csv(out.run_dir / "train.csv").drop(columns=["wall_time"]))
-        tables.append(pd.read_parquet(out.run_dir / "episodes.parquet"))
-    pd.testing.assert_frame_equal(curves[0], curves[1])
-    pd.testing.assert_frame_equal(tables[0], tables[1])
+def test_training_gives_the_same_numbers_in_another_process(tmp_path):
+    """Same seed, another interpreter with another hash seed: the same curve and episodes."""
+    cell = tiny_cell("a2c-lstm", "Faces-Staged-v0", seed=3)
+    here = run_cell(cell, tmp_path / "here")
+    assert here.status == "ok", here.error
+    script = (
+        "import sys, json; from offbench.pipeline import Cell, run_cell; from offbench.evaluation import EvalProtocol\n"
+        f"cell = Cell('Faces-Staged-v0', 'a2c-lstm', seed=3, algo_options={tiny('a2c-lstm')!r}, "
+        "protocol=EvalProtocol(num_traces=4, budget_fracs=(0.2, 1.0), trials=1))\n"
+        "out = run_cell(cell, sys.argv[1]); assert out.status == 'ok', out.error\n"
+    )
+    env = {**os.environ, "PYTHONHASHSEED": "12345"}
+    subprocess.run([sys.executable, "-c", script, str(tmp_path / "there")], check=True, env=env, cwd=tmp_path)
+    there = tmp_path / "there" / cell.run_id
+    pd.testing.assert_frame_equal(
+        pd.read_csv(here.run_dir / "train.csv").drop(columns=["wall_time"]),
+        pd.read_csv(there / "train.csv").drop(columns=["wall_time"]),
+    )
+    pd.testing.assert_frame_equal(pd.read_parquet(here.run_dir / "episodes.parquet"),
+                                  pd.read_parquet(there / "episodes.parquet"))
+
+
+def test_the_time_limit_is_a_cap_that_the_summary_reports(tmp_path):
+    options = {**tiny("ppo"), "frames": 100_000, "time_limit": 1e-6}
+    outcome = run_cell(Cell("Faces-v0", "ppo", seed=0, algo_options=options, protocol=TINY_PROTOCOL), tmp_path)
+    assert outcome.status == "ok", outcome.error
+    train = json.loads((outcome.run_dir / "run.json").read_text())["train"]
+    # Stopped after the first batch, and says so.
+    assert train["time_limit_hit"] is True and train["frames"] == 8 * 40
+
+
+@pytest.fixture(scope="module")
+def trained_runs(tmp_path_factory):
+    """One tiny finished run per learner on Faces-v0."""
+    root = tmp_path_factory.mktemp("trained")
+    runs = {}
+    for algo in LEARNERS:
+        outcome = run_cell(tiny_cell(algo, "Faces-v0"), root)
+        assert outcome.status == "ok", outcome.error
+        runs[algo] = outcome.run_dir
+    return runs
+
+
+def _fresh_policy(algo: str, run_dir, **overrides):
+    entry = algo_registry.get(algo)
+    config = {**json.loads((run_dir / "run.json").read_text())["algo_config"], **overrides}
+    env = offbench.make_env("Faces-v0", num_envs=2, seed=0, split="test")
+    return entry, entry.build(offbench.BuildContext(env_id="Faces-v0", env=env, seed=0, config=config, make_env=None))
+
+
+def _one_line_error(excinfo, path) -> str:
+    message = str(excinfo.value)
+    assert "\n" not in message and str(path) in message
+    return message
 
 
 @pytest.mark.parametrize("algo", LEARNERS)
-def test_learned_policies_never_take_masked_actions(algo):
-    env = offbench.make_env("Faces-Staged-v0", num_envs=16, seed=3, split="train")
+def test_load_restores_the_trained_weights(trained_runs, algo):
+    entry, policy = _fresh_policy(algo, trained_runs[algo])
+    meta = entry.load(policy, trained_runs[algo])
+    saved = torch.load(trained_runs[algo] / WEIGHTS_FILE, weights_only=True)["state_dict"]
+    assert meta["algo"] == algo
+    for name, tensor in policy.state_dict().items():
+        assert torch.equal(tensor, saved[name])
+
+
+@pytest.mark.parametrize("algo", LEARNERS)
+def test_load_refuses_a_truncated_file(tmp_path, trained_runs, algo):
+    path = tmp_path / WEIGHTS_FILE
+    path.write_bytes((trained_runs[algo] / WEIGHTS_FILE).read_bytes()[:-200])
+    entry, policy = _fresh_policy(algo, trained_runs[algo])
+    with pytest.raises(ValueError) as excinfo:
+        entry.load(policy, tmp_path)
+    assert "truncated" in _one_line_error(excinfo, path)
+
+
+@pytest.mark.parametrize("algo", LEARNERS)
+def test_load_refuses_a_tampered_file(tmp_path, trained_runs, algo):
+    payload = torch.load(trained_runs[algo] / WEIGHTS_FILE, weights_only=True)
+    name = next(iter(payload["state_dict"]))
+    payload["state_dict"][name] = payload["state_dict"][name] + 1.0
+    torch.save(payload, tmp_path / WEIGHTS_FILE)
+    entry, policy = _fresh_policy(algo, trained_runs[algo])
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    with pytest.raises(ValueError) as excinfo:
+        entry.load(policy, tmp_path)
+    assert "modified" in _one_line_error(excinfo, tmp_path / WEIGHTS_FILE)
+    assert all(torch.equal(v, before[k]) for k, v in policy.state_dict().items())  # nothing was loaded
+
+
+@pytest.mark.parametrize("algo", LEARNERS)
+def test_load_refuses_weights_of_another_learner_or_architecture(trained_runs, algo):
+    entry, policy = _fresh_policy(algo, trained_runs[algo])
+    other = next(a for a in LEARNERS if a != algo)
+    with pytest.raises(ValueError) as excinfo:
+        entry.load(policy, trained_runs[other])
+    assert f"weights of '{other}'" in _one_line_error(excinfo, trained_runs[other] / WEIGHTS_FILE)
+    width = {"hidden": [16]} if "hidden" in entry.defaults else {"lstm_hidden": 16}
+    _, narrower = _fresh_policy(algo, trained_runs[algo], **width)
+    with pytest.raises(ValueError) as excinfo:
+        entry.load(narrower, trained_runs[algo])
+    assert "does not fit this policy" in _one_line_error(excinfo, trained_runs[algo] / WEIGHTS_FILE)
+
+
+def test_offbench_evaluate_refuses_a_missing_weights_file(tmp_path):
+    outcome = run_cell(tiny_cell("ppo", "Faces-v0"), tmp_path)
+    assert outcome.status == "ok", outcome.error
+    (outcome.run_dir / WEIGHTS_FILE).unlink()
+    with pytest.raises(ValueError, match="no weights file"):
+        reevaluate(outcome.run_dir)
+
+
+def test_env_minibatches_cover_every_env_once_and_refuse_too_many():
+    generator = torch.Generator().manual_seed(0)
+    parts = list(env_minibatches(10, 3, generator))
+    assert len(parts) == 3 and sorted(torch.cat(parts).tolist()) == list(range(10))
+    with pytest.raises(ValueError, match="minibatches \\(11\\) cannot exceed num_envs \\(10\\)"):
+        list(env_minibatches(10, 11, generator))
+
+
+@pytest.mark.parametrize("algo", LEARNERS)
+@pytest.mark.parametrize("env_id", ENVS)
+def test_learned_policies_never_take_masked_actions(algo, env_id):
+    env = offbench.make_env(env_id, num_envs=16, seed=3, split="train")
     entry = algo_registry.get(algo)
-    ctx = offbench.BuildContext(env_id="Faces-Staged-v0", env=env, seed=0, config=resolve_algo_config(entry, {}, "Faces-Staged-v0"), make_env=None)
+    ctx = offbench.BuildContext(env_id=env_id, env=env, seed=0, config=resolve_algo_config(entry, {}, env_id), make_env=None)
     policy = entry.build(ctx)
     played = entry.wrap_env(env, policy) if entry.wrap_env else env
     for exploration in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
@@ -82,12 +258,14 @@ def test_learned_policies_never_take_masked_actions(algo):
         assert taken.all(), f"{algo} took a masked action under {exploration}"
 
 
-def test_recurrent_state_is_reset_between_episodes():
+@pytest.mark.parametrize("algo", RECURRENT)
+def test_recurrent_state_is_reset_between_episodes(algo):
     env = offbench.make_env("Faces-v0", num_envs=2, seed=0, split="test")
     env.set_schedule(torch.tensor([3, 5, 3, 5]), torch.tensor([8, 8, 8, 8]))  # slot 0 plays trace 3 twice
-    ctx = offbench.BuildContext(env_id="Faces-v0", env=env, seed=0, config={}, make_env=None)
-    policy = RecurrentActorCritic(ctx.env)
-    played = wrap_env(env, policy)
+    entry = algo_registry.get(algo)
+    config = resolve_algo_config(entry, {}, "Faces-v0")
+    policy = entry.build(offbench.BuildContext(env_id="Faces-v0", env=env, seed=0, config=config, make_env=None))
+    played = entry.wrap_env(env, policy)
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         data = played.rollout(2 * env.horizon, policy, break_when_any_done=False)
     first, second = data[:, 0], data[:, env.horizon]
@@ -104,7 +282,7 @@ def test_learning_moves_the_score_on_an_easy_variant(tmp_path):
     protocol = EvalProtocol(num_traces=50, budget_fracs=(0.2, 1.0), trials=1)
     learned = run_cell(
         Cell("Faces-v0", "a2c-lstm", seed=0, env_options=easy, protocol=protocol,
-             algo_options={"frames": 40_960, "num_envs": 32, "rollout": 20, "time_limit": None,
+             algo_options={"frames": 40_960, "num_envs": 64, "rollout": 20, "minibatches": 2, "time_limit": None,
                            "actor_lr": 3e-3, "critic_lr": 3e-3}),
         tmp_path,
     )
