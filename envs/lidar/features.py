@@ -327,7 +327,8 @@ def points_to_range_image(spec: ScannerSpec, points: torch.Tensor) -> tuple[torc
     step = (high - low) / max(spec.rings - 1, 1)
     ring = torch.round((elev - low) / step).long() if spec.rings > 1 else torch.zeros_like(r, dtype=torch.long)
     az = torch.atan2(y, x)
-    col = torch.floor((az + math.pi) / (2 * math.pi / spec.azimuth_steps)).long() % spec.azimuth_steps
+    # The nearest firing azimuth: cells are centred on them.
+    col = torch.round((az + math.pi) / (2 * math.pi / spec.azimuth_steps)).long() % spec.azimuth_steps
     ok = (ring >= 0) & (ring < spec.rings)
     cell = ring[ok] * spec.azimuth_steps + col[ok]
     r, inten = r[ok], inten[ok]
