@@ -72,8 +72,13 @@ SPEED_SCALE = 10.0
 _TRACE_ID_STRIDE = 100_000
 
 
-def _default_workers() -> int:
-    return max(1, min(2, os.cpu_count() or 1))
+#: Below this many scans a second worker process costs more to start (it imports torch and
+#: scikit-learn again) than it saves.
+_PARALLEL_SCANS = 2000
+
+
+def _default_workers(scans: int) -> int:
+    return max(1, min(2, os.cpu_count() or 1)) if scans >= _PARALLEL_SCANS else 1
 
 
 @dataclass(frozen=True)
@@ -153,13 +158,12 @@ class LidarBanks:
     """The banks of the three trace splits, with what they were built from.
 
     Attributes:
-        banks: ``{"train", "val", "test"}`` -> :class:`~offbench.envs.traces.TraceBank`.
-        payload_bytes: per split ``[N, T]`` float64 bytes of each step's scan message.
+        banks: ``{"train", "val", "test"}`` -> :class:`~offbench.envs.traces.TraceBank` (with
+            per-step ``payload_bytes``: the bytes of each step's scan message).
         summary: class shares, accuracies and payload statistics per split (JSON-serialisable).
     """
 
     banks: dict[str, TraceBank]
-    payload_bytes: dict[str, torch.Tensor]
     summary: dict[str, Any]
 
 
@@ -194,7 +198,8 @@ def build_scan_table(
         cfg: the config (its drives, world, scanner and features).
         scans: a user's scan table (Parquet or CSV) or a directory of ``.npy`` point clouds with a
             ``labels.csv`` (see :mod:`.scans`); None simulates.
-        workers: processes for the simulation (default: up to 2).
+        workers: processes for the simulation (default: 2 on a machine with 2 or more cores when
+            there are at least 2,000 scans to simulate, else 1).
         use_cache: read and write the on-disk cache.
 
     Returns:
@@ -219,8 +224,10 @@ def build_scan_table(
     file = cache_dir() / f"scans-{key}.parquet"
     if use_cache and file.is_file():
         return _read_parquet(file), source
+    drives = cfg.drive_set()
+    scans_needed = drives.steps * sum(drives.drives.values())
     table = simulate_scan_table(
-        cfg.drive_set(), cfg.world, cfg.scanner, cfg.features, workers=workers or _default_workers()
+        drives, cfg.world, cfg.scanner, cfg.features, workers=workers or _default_workers(scans_needed)
     )
     if use_cache:
         _write_parquet(file, table)
@@ -302,7 +309,6 @@ def banks_from_scan_table(
         "feature_names": list(BANK_FEATURES),
     }
     banks: dict[str, TraceBank] = {}
-    payloads: dict[str, torch.Tensor] = {}
     for split in TRACE_SPLITS:
         stride = cfg.train_stride if split == "train" else cfg.eval_stride
         windows = _windows(table, split, cfg.horizon, stride)
@@ -326,21 +332,20 @@ def banks_from_scan_table(
             distance_scale=4.0,
             trace_ids=torch.from_numpy(trace_ids),
             provenance={**base, "split": split, "stride": stride},
+            payload_bytes=torch.from_numpy(payload[idx]),
         )
-        payloads[split] = torch.from_numpy(payload[idx])
         summary["splits"][split]["traces"] = len(windows)
-    return LidarBanks(banks=banks, payload_bytes=payloads, summary=summary)
+    return LidarBanks(banks=banks, summary=summary)
 
 
-_BANK_FIELDS = ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features", "embedding", "trace_ids")
+_BANK_FIELDS = (
+    "label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features", "embedding", "trace_ids", "payload_bytes",
+)
 
 
 def _save_banks(path: Path, banks: LidarBanks) -> None:
     blob = {
-        "splits": {
-            name: {**{f: getattr(bank, f) for f in _BANK_FIELDS}, "payload_bytes": banks.payload_bytes[name]}
-            for name, bank in banks.banks.items()
-        },
+        "splits": {name: {f: getattr(bank, f) for f in _BANK_FIELDS} for name, bank in banks.banks.items()},
         "provenance": {name: bank.provenance for name, bank in banks.banks.items()},
         "summary": banks.summary,
     }
@@ -349,21 +354,25 @@ def _save_banks(path: Path, banks: LidarBanks) -> None:
 
 def _load_banks(path: Path) -> LidarBanks:
     blob = torch.load(path, weights_only=True)
-    banks, payloads = {}, {}
-    for name, fields in blob["splits"].items():
-        banks[name] = TraceBank(
+    banks = {
+        name: TraceBank(
             **{f: fields[f] for f in _BANK_FIELDS},
             feature_names=BANK_FEATURES,
             num_classes=len(CLASS_NAMES),
             distance_scale=4.0,
             provenance=blob["provenance"][name],
         )
-        payloads[name] = fields["payload_bytes"]
-    return LidarBanks(banks=banks, payload_bytes=payloads, summary=blob["summary"])
+        for name, fields in blob["splits"].items()
+    }
+    return LidarBanks(banks=banks, summary=blob["summary"])
 
 
 @functools.lru_cache(maxsize=8)
-def _cached_banks(cfg: LidarDataConfig, scans_key: str | None, scans: str | None, use_cache: bool) -> LidarBanks:
+def _cached_banks(
+    cfg: LidarDataConfig, scans_key: str | None, scans: str | None, use_cache: bool, directory: str
+) -> LidarBanks:
+    # ``directory`` (the cache directory) is part of the key only so that moving the cache
+    # (``OFFBENCH_CACHE_DIR``) is honoured within a process.
     if scans is None:
         key = cache_key({"scans": cfg.scan_key(), "banks": cfg.bank_key()})
     else:
@@ -400,4 +409,4 @@ def build_lidar_banks(
     if scans is not None:
         scans_key = cache_key(_scan_file_key(scans))
         scans = str(Path(scans).expanduser())
-    return _cached_banks(cfg, scans_key, scans, use_cache)
+    return _cached_banks(cfg, scans_key, scans, use_cache, str(cache_dir()))

@@ -1,0 +1,200 @@
+"""LIDAR banks: splits from disjoint drives, the disk cache, reproducibility, users' own scans."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from offbench.envs.lidar import banks as banks_module
+from offbench.envs.lidar.banks import BANK_FEATURES, LidarDataConfig, build_lidar_banks, build_scan_table
+from offbench.envs.lidar.features import FeatureSpec, range_image_to_points
+from offbench.envs.lidar.render import scan_drive
+from offbench.envs.lidar.scanner import ScannerSpec
+from offbench.envs.lidar.scans import ScanTableError, class_shares, read_scan_table, validate_scan_table
+from offbench.envs.lidar.world import CLASS_NAMES, WorldConfig, simulate_drive
+
+#: A few short drives: enough for every split, built in seconds.
+TINY = LidarDataConfig(drive_steps=60, drives={"fit": 3, "train": 1, "val": 1, "test": 1}, horizon=20,
+                       train_stride=10, eval_stride=20)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def cache(tmp_path_factory):
+    """A cache directory of this module's own (never the user's)."""
+    directory = tmp_path_factory.mktemp("lidar-cache")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("OFFBENCH_CACHE_DIR", str(directory))
+        yield directory / "lidar"
+
+
+@pytest.fixture(scope="module")
+def tiny_table(cache):
+    return build_scan_table(TINY, workers=1)[0]
+
+
+def test_banks_have_the_documented_layout(tiny_table):
+    banks = build_lidar_banks(TINY)
+    for split, bank in banks.banks.items():
+        n = {"train": 5, "val": 3, "test": 3}[split]  # (60 - 20) / stride + 1 traces per drive
+        assert bank.label.shape == (n, 20) and bank.payload_bytes.shape == (n, 20)
+        assert bank.feature_names == BANK_FEATURES and bank.num_classes == len(CLASS_NAMES)
+        assert float(bank.features.min()) >= 0.0 and float(bank.features.max()) <= 1.0
+        assert torch.allclose(bank.embedding.norm(dim=-1), torch.ones(n, 20), atol=1e-5)
+        # A full scan's message: returns x 16 bytes, and the payload feature is its share of 28,800.
+        assert torch.allclose(bank.payload_bytes.float() / (28_800 * 16), bank.features[..., 2], atol=1e-6)
+        assert bank.provenance["generator"] == "offbench.envs.lidar" and bank.provenance["split"] == split
+    summary = banks.summary["splits"]
+    assert set(summary) == {"fit", "train", "val", "test"}
+    assert summary["fit"]["scans"] == 180 and summary["test"]["traces"] == 3
+
+
+def test_trace_splits_come_from_disjoint_drives(tiny_table):
+    banks = build_lidar_banks(TINY)
+    drives = {split: set((bank.trace_ids // 100_000).tolist()) for split, bank in banks.banks.items()}
+    assert not (drives["train"] & drives["val"]) and not (drives["train"] & drives["test"])
+    assert not (drives["val"] & drives["test"])
+    fit = set(tiny_table.loc[tiny_table["split"] == "fit", "drive"])
+    assert not fit & set().union(*drives.values())
+    # Each trace is the scans it names: its label row is the table's labels from its start step.
+    bank = banks.banks["test"]
+    drive, start = divmod(int(bank.trace_ids[1]), 100_000)
+    rows = tiny_table[(tiny_table["drive"] == drive) & (tiny_table["t"] >= start)].head(20)
+    assert rows["label"].tolist() == bank.label[1].tolist()
+    assert rows["payload_bytes"].tolist() == bank.payload_bytes[1].tolist()
+
+
+def test_banks_are_cached_on_disk_and_reused(tiny_table, cache, monkeypatch):
+    first = build_lidar_banks(TINY)
+    assert list(cache.glob("scans-*.parquet")) and list(cache.glob("banks-*.pt"))
+    assert not list(cache.glob(".*.tmp"))  # atomic writes leave no temporary file
+    banks_module._cached_banks.cache_clear()
+
+    def no_simulation(*args, **kwargs):
+        raise AssertionError("the cached banks should have been read")
+
+    monkeypatch.setattr(banks_module, "simulate_scan_table", no_simulation)
+    again = build_lidar_banks(TINY)
+    for split in first.banks:
+        a, b = first.banks[split], again.banks[split]
+        for name in ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features", "embedding", "payload_bytes", "trace_ids"):
+            assert torch.equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_cache_key_changes_with_every_parameter():
+    base = TINY.scan_key()
+    for changed in (
+        LidarDataConfig(**{**_fields(TINY), "seed": 1}),
+        LidarDataConfig(**{**_fields(TINY), "drive_steps": 61}),
+        LidarDataConfig(**{**_fields(TINY), "world": WorldConfig(crossing_rate=0.3)}),
+        LidarDataConfig(**{**_fields(TINY), "scanner": ScannerSpec(dropout=0.03)}),
+    ):
+        assert changed.scan_key() != base
+    assert LidarDataConfig(**{**_fields(TINY), "horizon": 10}).bank_key() != TINY.bank_key()
+
+
+def _fields(cfg: LidarDataConfig) -> dict:
+    return {f: getattr(cfg, f) for f in cfg.__dataclass_fields__} | {"drives": dict(cfg.drives)}
+
+
+_DIGEST = """
+import hashlib, sys
+from offbench.envs.lidar.banks import LidarDataConfig, build_lidar_banks
+cfg = LidarDataConfig(drive_steps=60, drives={"fit": 3, "train": 1, "val": 1, "test": 1}, horizon=20, eval_stride=20)
+bank = build_lidar_banks(cfg, use_cache=False).banks["test"]
+h = hashlib.sha256()
+for name in ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features", "payload_bytes"):
+    h.update(getattr(bank, name).numpy().tobytes())
+print(h.hexdigest())
+"""
+
+
+def test_same_seed_same_banks_in_any_process():
+    digests = set()
+    for hash_seed in ("1", "2"):
+        env = {**os.environ, "PYTHONHASHSEED": hash_seed}
+        out = subprocess.run([sys.executable, "-c", _DIGEST], capture_output=True, text=True, env=env, check=True)
+        digests.add(out.stdout.strip())
+    assert len(digests) == 1
+
+
+def test_a_users_scan_table_goes_through_the_same_path(tiny_table, tmp_path):
+    path = tmp_path / "my_scans.parquet"
+    tiny_table.to_parquet(path)
+    mine = build_lidar_banks(TINY, scans=path)
+    simulated = build_lidar_banks(TINY)
+    for split in ("train", "test"):
+        assert torch.equal(mine.banks[split].label, simulated.banks[split].label)
+        assert torch.equal(mine.banks[split].cloud_pred, simulated.banks[split].cloud_pred)
+        assert torch.equal(mine.banks[split].payload_bytes, simulated.banks[split].payload_bytes)
+    assert mine.banks["test"].provenance["scans"]["kind"] == "user"
+    csv = tmp_path / "my_scans.csv"
+    tiny_table.to_csv(csv, index=False)
+    assert len(read_scan_table(csv)) == len(tiny_table)
+
+
+def test_a_directory_of_point_clouds_gives_the_same_features(tiny_table, tmp_path):
+    cfg, table = TINY, tiny_table
+    spec, rows = ScannerSpec(), []
+    drive_ids = iter(range(len(table["drive"].unique())))
+    for split in ("fit", "train", "val", "test"):
+        for index in range(dict(cfg.drives)[split]):
+            drive_id, seed = next(drive_ids), cfg.drive_set().drive_seed(split, index)
+            drive = simulate_drive(cfg.world, cfg.drive_steps, seed)
+            for steps, ranges, intensity in scan_drive(drive, spec, seed):
+                for k, t in enumerate(steps):
+                    name = f"d{drive_id}/scan{t:03d}.npy"
+                    (tmp_path / f"d{drive_id}").mkdir(exist_ok=True)
+                    np.save(tmp_path / name, range_image_to_points(spec, ranges[k], intensity[k]).numpy())
+                    rows.append({"drive": drive_id, "t": int(t), "split": split, "label": CLASS_NAMES[drive.label[t]],
+                                 "speed": drive.speed[t], "file": name})
+    pd.DataFrame(rows).to_csv(tmp_path / "labels.csv", index=False)
+    mine, source = build_scan_table(cfg, scans=tmp_path, use_cache=False)
+    assert source["kind"] == "user"
+    assert (mine["label"].to_numpy() == table["label"].to_numpy()).all()
+    assert (mine["payload_bytes"].to_numpy() == table["payload_bytes"].to_numpy()).all()
+    numeric = [c for c in table.columns if c.startswith(("robot_", "cloud_", "desc_")) or c == "scan_change"]
+    np.testing.assert_allclose(mine[numeric].to_numpy(), table[numeric].to_numpy(), atol=2e-3)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda f: f.drop(columns=["payload_bytes"]), "missing column 'payload_bytes'"),
+        (lambda f: f.assign(label=f["label"] + 7), "labels must lie in 0..3"),
+        (lambda f: f.assign(split="holdout"), "unknown split"),
+        (lambda f: f.assign(label=f["label"].astype(float)), "column 'label' must be integer"),
+        (lambda f: f[f["t"] != 5], "without gaps"),
+        (lambda f: f.assign(scan_change=2.0), r"scan_change must lie in \[0, 1\]"),
+    ],
+)
+def test_bad_scan_tables_are_refused_with_the_reason(tiny_table, change, message):
+    with pytest.raises(ScanTableError, match=message):
+        validate_scan_table(change(tiny_table.copy()), FeatureSpec())
+
+
+def test_bad_configs_and_sources_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="drive_steps"):
+        LidarDataConfig(drive_steps=10, horizon=20)
+    with pytest.raises(ValueError, match="unknown split"):
+        LidarDataConfig(drives={"holdout": 1})
+    with pytest.raises(ValueError, match="scans not found"):
+        build_lidar_banks(TINY, scans=tmp_path / "nothing.parquet")
+    with pytest.raises(ScanTableError, match="labels.csv"):
+        build_scan_table(TINY, scans=tmp_path, use_cache=False)
+
+
+def test_default_streets_are_balanced():
+    # The ground truth alone (no scans): the default world on a few drives.
+    cfg = LidarDataConfig()
+    labels = np.concatenate(
+        [simulate_drive(cfg.world, cfg.drive_steps, cfg.drive_set().drive_seed("test", i)).label for i in range(6)]
+    )
+    shares = class_shares(labels)
+    assert max(shares.values()) <= 0.6
+    assert sum(share >= 0.05 for share in shares.values()) >= 3
