@@ -62,7 +62,7 @@ __all__ = [
 #: Name and version of this generator, recorded in every bank's provenance and cache key; bump
 #: the version whenever the simulator, features or models change their numbers.
 GENERATOR = "offbench.envs.lidar"
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 #: Splits that hold traces (``fit`` drives only train the models).
 TRACE_SPLITS = ("train", "val", "test")
 #: The bank's feature columns, in order.

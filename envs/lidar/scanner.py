@@ -181,9 +181,12 @@ def _cylinder_intervals(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Entry and exit distances of horizontal rays through circular footprints (``[K]`` each)."""
     cx, cy, r = cyl[b, n].unbind(-1)[:3]
-    # |t u - c|^2 = r^2  ->  t^2 - 2 t (u . c) + |c|^2 - r^2 = 0
+    # |t u - c|^2 = r^2  ->  t = u.c -+ sqrt(r^2 - p^2), p = u x c the ray's distance from the
+    # centre. Written with p rather than (u.c)^2 - |c|^2 + r^2, which cancels catastrophically in
+    # float32 for a thin pole far away.
     proj = cos_a * cx + sin_a * cy
-    disc = proj * proj - (cx * cx + cy * cy - r * r)
+    perp = cos_a * cy - sin_a * cx
+    disc = r * r - perp * perp
     root = torch.sqrt(disc.clamp(min=0.0))
     t_in, t_out = proj - root, proj + root
     hit = (disc > 0) & (t_out > 0)

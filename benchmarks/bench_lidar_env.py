@@ -1,0 +1,150 @@
+"""LIDAR env speed, link calibration and oracle time; prints the figures docs/lidar.md reports.
+
+    python benchmarks/bench_lidar_env.py                  # everything
+    python benchmarks/bench_lidar_env.py --only speed     # one of: speed, calibration, oracle
+
+1. Env steps per second with a random policy at ``num_envs`` 4096 through TorchRL (``env.rollout``
+   and a ``Collector``), ``Lidar-v0`` against ``Faces-v0`` measured in the same run (target: at
+   least half of Faces).
+2. Calibration: what the ``stream`` policy receives over ``Lidar-v0``'s link on the 100 test
+   traces, from the link's plan (``offbench.envs.links.stream_figures``) and counted through the
+   env (target: 16.4 +- 1.0 Mbit/s on the wire and 3.9 +- 0.3 Hz, the paper's WiFi measurement);
+   the same for ``Lidar-Shared-v0``.
+3. The exact oracle on the full evaluation protocol (2,000 episodes, T = 80) of both ids, as a
+   policy through the collector (target <= 30 s).
+
+The banks must be built (they are cached: run ``benchmarks/bench_lidar_bank.py`` first, or let
+this script build them). The load average is printed: the machine is shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import torch
+
+from offbench.threads import torch_threads
+
+
+def load() -> str:
+    return "load average: " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def _best_of(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - tic)
+    return min(times)
+
+
+def bench_speed(num_envs: int, steps: int, repeats: int) -> None:
+    import offbench
+    from offbench.baselines.heuristics import RandomPolicy
+    from torchrl.collectors import Collector
+
+    rates: dict[str, tuple[float, float]] = {}
+    for env_id, options in (("Faces-v0", {}), ("Lidar-v0", {}), ("Lidar-v0 (instant link)", {"network": "instant"}),
+                            ("Lidar-Shared-v0", {})):
+        env = offbench.make_env(env_id.split(" ")[0], num_envs=num_envs, seed=0, split="train", **options)
+        policy = RandomPolicy(env, seed=0)
+        env.rollout(env.horizon, policy, break_when_any_done=False)  # warm-up
+        rollout = steps * num_envs / _best_of(lambda: env.rollout(steps, policy, break_when_any_done=False), repeats)
+        frames = num_envs * steps
+
+        def collect() -> None:
+            collector = Collector(
+                env, policy, frames_per_batch=frames, total_frames=frames,
+                auto_register_policy_transforms=False, trust_policy=True,
+                policy_device="cpu", env_device="cpu", storing_device="cpu",
+            )
+            next(iter(collector))
+            collector.shutdown()
+
+        collected = frames / _best_of(collect, repeats)
+        rates[env_id] = (rollout, collected)
+        print(f"{env_id}: random policy, num_envs={num_envs}, {steps} steps (resets included): "
+              f"env.rollout {rollout:,.0f} steps/s, Collector {collected:,.0f} steps/s")
+    faces = rates["Faces-v0"]
+    for env_id, (rollout, collected) in rates.items():
+        if env_id != "Faces-v0":
+            print(f"{env_id} / Faces-v0: rollout {rollout / faces[0]:.2f}, Collector {collected / faces[1]:.2f} (target >= 0.5)")
+    print(load())
+
+
+def bench_calibration() -> None:
+    import offbench
+    from offbench.baselines.link_policies import StreamPolicy
+    from offbench.envs.links import stream_figures
+
+    for env_id in ("Lidar-v0", "Lidar-Shared-v0"):
+        probe = offbench.make_env(env_id, split="test")
+        bank, link, horizon = probe.bank, probe.link, probe.horizon
+        n = bank.num_traces
+        figures = stream_figures(link, bank.trace_ids, bank.payload_bytes).summary()
+        print(f"{env_id}, stream over the {n} test traces, from the plan: {figures['hz']:.2f} +- {figures['hz_std']:.2f} Hz received, "
+              f"{figures['wire_mbps']:.2f} +- {figures['wire_mbps_std']:.2f} Mbit/s on the wire "
+              f"({figures['goodput_mbps']:.2f} Mbit/s of payload), {figures['sent_hz']:.2f} Hz sent, "
+              f"delay {figures['delay_steps']:.2f} steps, lost {figures['lost_share']:.1%}")
+        # Through the env: the stream policy with the whole budget, link keys = trace ids (as the
+        # evaluation plays them). The k-th answer is the k-th request that was not lost.
+        env = offbench.make_env(env_id, num_envs=n, split="test")
+        env.set_schedule(torch.arange(n), torch.full((n,), horizon))
+        data = env.rollout(horizon, StreamPolicy(env), break_when_any_done=False)
+        env.clear_schedule()
+        info = data["next", "info"]
+        answers = info["cloud_answer"].sum(-1)
+        sent_ok = info["cloud_query"] & ~info["lost"]
+        rank = sent_ok.long().cumsum(-1)
+        answered = sent_ok & (rank <= answers.unsqueeze(-1))
+        seconds = horizon * link.step_seconds
+        wire = (info["bytes_sent"] * answered).sum(-1).double() * 8 * float(getattr(link, "overhead", 1.0)) / seconds / 1e6
+        hz = answers.double() / seconds
+        print(f"{env_id}, stream through the env: {hz.mean():.2f} +- {hz.std():.2f} Hz received, "
+              f"{wire.mean():.2f} +- {wire.std():.2f} Mbit/s on the wire")
+    print("target (Lidar-v0, the paper's WiFi measurement): 3.9 +- 0.3 Hz, 16.4 +- 1.0 Mbit/s")
+    print(load())
+
+
+def bench_oracle(repeats: int) -> None:
+    import offbench
+    from offbench.baselines.oracle import OraclePolicy
+    from offbench.evaluation import EvalProtocol, evaluate_policy
+
+    protocol = EvalProtocol()
+    for env_id in ("Lidar-v0", "Lidar-Shared-v0"):
+        env = offbench.make_env(env_id, num_envs=protocol.episodes_per_trial, split="test", privileged=True)
+        result = {}
+
+        def run() -> None:
+            result["table"] = evaluate_policy(env, OraclePolicy(env), protocol)
+
+        seconds = _best_of(run, repeats)
+        table = result["table"]
+        print(f"{env_id}: oracle on {len(table)} episodes (T={env.horizon}) through the collector: {seconds:.2f} s "
+              f"(target <= 30 s); mean return {table['return'].mean():.1f}, cloud queries {table['cloud_queries'].mean():.2f}")
+    print(load())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--only", choices=("speed", "calibration", "oracle"))
+    parser.add_argument("--num-envs", type=int, default=4096)
+    parser.add_argument("--steps", type=int, default=240)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    print(load())
+    with torch_threads():  # as every offbench cell runs
+        if args.only in (None, "speed"):
+            bench_speed(args.num_envs, args.steps, args.repeats)
+        if args.only in (None, "calibration"):
+            bench_calibration()
+        if args.only in (None, "oracle"):
+            bench_oracle(args.repeats)
+
+
+if __name__ == "__main__":
+    main()
