@@ -4,7 +4,7 @@
   downsampled scan (:func:`~offbench.envs.lidar.features.robot_features`), standardised first:
   30 weights, a dot product per class per scan, small enough for any robot.
 * **Cloud**: a histogram gradient-boosted tree ensemble (200 rounds of 31-leaf trees per class)
-  on the 34 features of the full scan (:func:`~offbench.envs.lidar.features.cloud_features`).
+  on the 31 features of the full scan (:func:`~offbench.envs.lidar.features.cloud_features`).
 
 Both are fitted on the ``fit`` drives only, which no trace of the ``train``, ``val`` or ``test``
 splits comes from. A model's prediction is the class of largest probability and its confidence

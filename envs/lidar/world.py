@@ -13,8 +13,8 @@ reflectivity: buildings 0.3-0.7, vehicles 0.5-0.9 (paint, glass, plates), pedest
 (clothing), traffic cones and barriers 0.7-0.95 (retro-reflective), wheelie bins, skips and
 debris 0.08-0.3 (dark plastic, dull steel), ground 0.15. Adults are 1.5-1.95 m tall, children
 1.15-1.45 m; bins 0.85-1.05 m. The robot drives
-at a desired speed that changes every few seconds and brakes for pedestrians and vehicles in its
-path, so that it stops about 4 m short of them.
+at a desired speed that changes every few seconds, brakes for pedestrians and vehicles in its
+path (stopping about 4 m short of them) and slows down to pass road works.
 
 The task of every step is exact: **the class of the nearest obstacle in the robot's path within
 15 m**, where the path is the corridor straight ahead of the robot along its heading, 15 m long and
