@@ -136,8 +136,8 @@ def main() -> None:
         print(f"reference numpy caster (every laser x every obstacle, {args.reference_scans} scans): "
               f"{wall / args.reference_scans * 1e3:.1f} ms/scan wall, {cpu / args.reference_scans * 1e3:.1f} ms/scan cpu; "
               f"largest range difference to the torch caster {np.abs(ref - tor)[both].max() * 1e3:.1f} mm, "
-              f"{int(at_cutoff.sum())} of {ref.size:,} lasers differ in returning at all "
-              f"(ranges {np.maximum(ref, tor)[at_cutoff].min() if at_cutoff.any() else float('nan'):.2f} m and up)")
+              f"{int(at_cutoff.sum())} of {ref.size:,} lasers differ in returning at all"
+              + (f" (at {np.maximum(ref, tor)[at_cutoff].min():.2f} m and beyond)" if at_cutoff.any() else ""))
     print("load average:", " ".join(f"{x:.2f}" for x in os.getloadavg()))
 
 
