@@ -236,8 +236,8 @@ def test_oracle_needs_privileged_env_and_others_never_read_it():
         OraclePolicy(env)
     ctx = BuildContext(env_id="Faces-v0", env=env, seed=0, config={}, make_env=lambda **kw: None)
     for entry in algo_registry.entries():
-        if entry.privileged or entry.learns or entry.id in ("threshold", "percentile", "budget-aware"):
-            continue
+        if entry.privileged or entry.learns or entry.used_splits:
+            continue  # tuned and learned policies need ctx.make_env, which this context lacks
         policy = entry.build(ctx)
         keys = [k if isinstance(k, str) else k[0] for k in policy.in_keys]
         assert "privileged" not in keys, entry.id
