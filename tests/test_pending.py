@@ -129,8 +129,8 @@ def test_masked_and_cloud_answer_with_the_instant_link():
     assert not info["lost"].item()
 
 
-def _bank_with_payload(payload: torch.Tensor) -> TraceBank:
-    bank = synthetic_bank(num_traces=payload.shape[0], horizon=payload.shape[1], seed=4)
+def _bank_with_payload(payload: torch.Tensor, horizon: int | None = None) -> TraceBank:
+    bank = synthetic_bank(num_traces=payload.shape[0], horizon=horizon or payload.shape[1], seed=4)
     fields = {f: getattr(bank, f) for f in ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features")}
     return TraceBank(**fields, feature_names=bank.feature_names, num_classes=bank.num_classes, payload_bytes=payload)
 
@@ -164,10 +164,8 @@ def test_payload_goes_to_the_link_and_to_bytes_sent(tmp_path):
     with pytest.raises(ValueError, match="non-negative"):
         OffloadEnv(plain, payload_bytes=-1.0)
     with pytest.raises(ValueError, match="payload_bytes has shape"):
-        _bank_with_payload(payload).subset([0]).__class__(
-            **{**{f: getattr(bank, f) for f in ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features")},
-               "feature_names": bank.feature_names, "num_classes": bank.num_classes, "payload_bytes": payload[:, :2]}
-        )
+        _bank_with_payload(payload[:, :2], horizon=5)
+    assert torch.equal(bank.subset([1]).payload_bytes, payload[1:])
     with pytest.raises(ValueError, match="finite and non-negative"):
         _bank_with_payload(-payload)
 
@@ -238,8 +236,9 @@ def test_link_plan_contract_errors():
     with pytest.raises(LinkPlanError, match="integer"):
         LinkPlan(arrival=t.float(), free_at=t + 1)
     ok = LinkPlan(arrival=torch.where(t == 2, LOST, t + 1).to(torch.int32), free_at=(t + 2).to(torch.int32))
-    assert ok.arrival.dtype == torch.int64 and not ok.is_instant()
-    assert InstantLink().plan(torch.zeros(2, dtype=torch.int64), torch.zeros(2, 4, dtype=torch.float64)).is_instant()
+    assert ok.arrival.dtype == torch.int64 and ok.free_at.dtype == torch.int64
+    instant = InstantLink().plan(torch.zeros(2, dtype=torch.int64), torch.zeros(2, 4, dtype=torch.float64))
+    assert torch.equal(instant.arrival, t) and torch.equal(instant.free_at, t + 1)
 
     class _Short(ConstantDelayLink):
         def plan(self, keys, payload_bytes):
