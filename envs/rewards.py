@@ -1,7 +1,8 @@
 """Reward model of the offloading MDP: r_t = -alpha * loss(y_t, yhat_t) - beta * cost(a_t).
 
-Two presets come from REFERENCE.md: ``paper-code`` (the weights the published code ran, the
-default) and ``paper-text`` (the weights the paper's text states). Losses are functions of the
+Two presets: ``paper-code`` (the weights the paper's published code ran: loss weight 10, costs
+0/0/1/5; the default) and ``paper-text`` (the weights the paper's text states: alpha 1, beta 7,
+costs 0/0/0.4/8; with them one cloud query outweighs any misclassification it could fix). Losses are functions of the
 output prediction, its confidence and the label; an empty cache outputs "no prediction", which is
 always wrong under the zero-one loss and a uniform guess under cross-entropy.
 """
@@ -66,8 +67,10 @@ class RewardModel:
             raise ValueError(f"costs needs one value per action (4), got {len(self.costs)}")
         if any(not math.isfinite(c) or c < 0 for c in self.costs):
             raise ValueError(f"costs must be finite and non-negative, got {self.costs}")
-        if self.alpha < 0 or self.beta < 0:
-            raise ValueError("alpha and beta must be non-negative")
+        for name in ("alpha", "beta"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if self.loss not in LOSSES:
             raise ValueError(f"unknown loss {self.loss!r}; choose one of {sorted(LOSSES)}")
         object.__setattr__(self, "costs", tuple(float(c) for c in self.costs))

@@ -5,14 +5,17 @@ The Python entry points most users need::
     import offbench
     env = offbench.make_env("Faces-v0", num_envs=8, seed=0, split="test")
     offbench.list_envs(), offbench.list_algorithms()
+    result = offbench.run(envs=["Faces-v0"], algos=["all-cloud"], seeds=[0], out="runs/demo")
+    offbench.summary(result.episodes)
+
+docs/api.md documents the API.
 """
 
 from __future__ import annotations
 
-import inspect
-from typing import Any
-
+from .building import make_env
 from .registry import (
+    SPLITS,
     AlgoEntry,
     BuildContext,
     EnvEntry,
@@ -35,42 +38,32 @@ __all__ = [
     "UnknownIdError",
     "register_env",
     "register_algorithm",
+    "SPLITS",
+    "run",
+    "load_results",
+    "summary",
     "__version__",
 ]
 
-SPLITS = ("train", "val", "test")
+def run(*args, **kwargs):
+    """Run a grid exactly as ``offbench run`` does (see :func:`offbench.api.run` and docs/api.md)."""
+    from .api import run as _run
+
+    return _run(*args, **kwargs)
 
 
-def make_env(env_id: str, *, num_envs: int = 1, seed: int = 0, split: str = "test", **overrides: Any):
-    """Build a registered env.
+def load_results(results_dir):
+    """Every finished run under a directory, and what was left out (see docs/api.md)."""
+    from .results import load_results as _load
 
-    Args:
-        env_id: a registered id such as ``"Faces-v0"`` (see :func:`list_envs`).
-        num_envs: batch size of the env.
-        seed: seed of the env's own generator (resets).
-        split: which traces to replay: ``"train"``, ``"val"`` (for tuning) or ``"test"``.
-        **overrides: scenario parameters (``reward="paper-text"``, ``traces="my.parquet"``, ...).
+    return _load(results_dir)
 
-    Returns:
-        A TorchRL ``EnvBase`` with ``batch_size=[num_envs]``.
 
-    Raises:
-        UnknownIdError: for an id that is not registered (the message lists close matches).
-        ValueError: for a bad split or an override the scenario does not take.
-    """
-    entry = env_registry.get(env_id)
-    if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
-    params = inspect.signature(entry.make).parameters
-    if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        unknown = sorted(set(overrides) - set(params))
-        if unknown:
-            known = sorted(k for k in params if k not in ("num_envs", "seed", "split"))
-            raise ValueError(
-                f"{env_id} does not take the option(s) {', '.join(unknown)}; "
-                f"it takes: {', '.join(known)}"
-            )
-    return entry.make(num_envs=num_envs, seed=seed, split=split, **overrides)
+def summary(episodes):
+    """The one aggregation of episodes into policy scores (the CLI summary's table)."""
+    from .scores import summary_table
+
+    return summary_table(episodes)
 
 
 def list_envs() -> list[str]:

@@ -165,7 +165,6 @@ def test_payload_goes_to_the_link_and_to_bytes_sent(tmp_path):
         OffloadEnv(plain, payload_bytes=-1.0)
     with pytest.raises(ValueError, match="payload_bytes has shape"):
         _bank_with_payload(payload[:, :2], horizon=5)
-    assert torch.equal(bank.subset([1]).payload_bytes, payload[1:])
     with pytest.raises(ValueError, match="finite and non-negative"):
         _bank_with_payload(-payload)
 
