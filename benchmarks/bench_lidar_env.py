@@ -7,7 +7,8 @@
    and a ``Collector``), ``Lidar-v0`` against ``Faces-v0`` measured in the same run (target: at
    least half of Faces).
 2. Calibration: what the ``stream`` policy receives over ``Lidar-v0``'s link on the 100 test
-   traces, from the link's plan (``offbench.envs.links.stream_figures``) and counted through the
+   traces x 4 trials of the evaluation protocol (with its per-(trace, trial) link keys), from the
+   link's plan (``offbench.envs.links.stream_figures``) and counted through the
    env (target: 16.4 +- 1.0 Mbit/s on the wire and 3.9 +- 0.3 Hz, the paper's WiFi measurement);
    the same for ``Lidar-Shared-v0``.
 3. The exact oracle on the full evaluation protocol (2,000 episodes, T = 80) of both ids, as a
@@ -79,20 +80,26 @@ def bench_calibration() -> None:
     import offbench
     from offbench.baselines.link_policies import StreamPolicy
     from offbench.envs.links import stream_figures
+    from offbench.evaluation import EvalProtocol, link_keys
 
     for env_id in ("Lidar-v0", "Lidar-Shared-v0"):
         probe = offbench.make_env(env_id, split="test")
         bank, link, horizon = probe.bank, probe.link, probe.horizon
-        n = bank.num_traces
-        figures = stream_figures(link, bank.trace_ids, bank.payload_bytes).summary()
-        print(f"{env_id}, stream over the {n} test traces, from the plan: {figures['hz']:.2f} +- {figures['hz_std']:.2f} Hz received, "
+        protocol = EvalProtocol()
+        # Every (trace, trial) of the evaluation protocol, with the link keys the evaluation uses.
+        rows = torch.arange(bank.num_traces).repeat(protocol.trials)
+        keys = torch.cat([link_keys(bank.trace_ids, trial) for trial in range(protocol.trials)])
+        n = rows.numel()
+        figures = stream_figures(link, keys, bank.payload_bytes[rows]).summary()
+        print(f"{env_id}, stream over the {bank.num_traces} test traces x {protocol.trials} trials, from the plan: "
+              f"{figures['hz']:.2f} +- {figures['hz_std']:.2f} Hz received, "
               f"{figures['wire_mbps']:.2f} +- {figures['wire_mbps_std']:.2f} Mbit/s on the wire "
               f"({figures['goodput_mbps']:.2f} Mbit/s of payload), {figures['sent_hz']:.2f} Hz sent, "
               f"delay {figures['delay_steps']:.2f} steps, lost {figures['lost_share']:.1%}")
-        # Through the env: the stream policy with the whole budget, link keys = trace ids (as the
-        # evaluation plays them). The k-th answer is the k-th request that was not lost.
+        # Through the env: the stream policy with the whole budget on the same episodes. The k-th
+        # answer of an episode is its k-th request that was not lost.
         env = offbench.make_env(env_id, num_envs=n, split="test")
-        env.set_schedule(torch.arange(n), torch.full((n,), horizon))
+        env.set_schedule(rows, torch.full((n,), horizon), link_keys=keys)
         data = env.rollout(horizon, StreamPolicy(env), break_when_any_done=False)
         env.clear_schedule()
         info = data["next", "info"]
