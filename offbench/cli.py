@@ -415,6 +415,8 @@ def _parser() -> argparse.ArgumentParser:
     examples.add_argument("--seconds", type=float, default=60.0, help="length of each trace before it loops (default 60)")
     examples.add_argument("--key", type=int, default=0, help="key of the generated link episode (default 0)")
     examples.set_defaults(func=_cmd_traces_link_examples)
+    from .envs.video.builder import register_cli as register_video_cli
+    register_video_cli(traces_sub)
 
     report = sub.add_parser(
         "report",
