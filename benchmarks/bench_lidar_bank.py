@@ -2,7 +2,7 @@
 
     python benchmarks/bench_lidar_bank.py [--cache DIR] [--workers N]
 
-1. Cold: the default config's 35 drives of 440 scans simulated, featurised, the two models fitted
+1. Cold: the default config's 40 drives of 440 scans simulated, featurised, the two models fitted
    and the banks cut, into an empty cache directory (a fresh temporary one unless ``--cache``
    names one). Target: at most 2 minutes on 2 cores.
 2. Cached: the same call in a new process (reads the banks from disk), and ``make_env("Lidar-v0")``

@@ -100,7 +100,7 @@ class LidarDataConfig:
 
     seed: int = 0
     drive_steps: int = 440
-    drives: Mapping[str, int] = field(default_factory=lambda: {"fit": 10, "train": 10, "val": 5, "test": 10})
+    drives: Mapping[str, int] = field(default_factory=lambda: {"fit": 10, "train": 10, "val": 10, "test": 10})
     horizon: int = 80
     train_stride: int = 10
     eval_stride: int = 40
@@ -393,7 +393,7 @@ def build_lidar_banks(
     """The train, val and test banks of a config (or of a user's scans), cached.
 
     Cached in-process and on disk (see :mod:`.cache`); the first build of the default config
-    simulates 35 drives of 440 scans. The banks are shared between callers: do not modify their
+    simulates 40 drives of 440 scans. The banks are shared between callers: do not modify their
     tensors in place.
 
     Args:
