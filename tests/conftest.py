@@ -1,4 +1,4 @@
-"""Test settings: one torch thread, as offbench runs every cell (see offbench.pipeline.cell_threads)."""
+"""Test settings: one torch thread, as offbench runs every cell (see offbench.threads)."""
 
 import torch
 

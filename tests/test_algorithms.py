@@ -99,7 +99,7 @@ def test_the_paper_preset_is_the_papers_architecture_and_settings():
     policy = entry.build(ctx)
     shapes = {name: tuple(p.shape) for name, p in policy.actor.named_parameters()}
     assert (256, 64) in shapes.values() and (4 * 64, 64) in shapes.values()  # FC(256) after LSTM(64)
-    with pytest.raises(ValueError, match="no preset 'fast'"):
+    with pytest.raises(ValueError, match="option 'preset' must be one of paper, tuned, got 'fast'"):
         resolve_algo_config(entry, {"preset": "fast"}, "Faces-v0")
 
 
