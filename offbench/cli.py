@@ -8,6 +8,7 @@ shows it).
 from __future__ import annotations
 
 import argparse
+import difflib
 import os
 import sys
 import time
@@ -266,9 +267,53 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------- list
+def _describe_option(option: Any) -> str:
+    """``float in (0, 1], default 0.5: what it is`` for one declared option."""
+    rule = option.kind
+    if option.choices:
+        rule += " (" + " | ".join(str(c) for c in option.choices) + ")"
+    elif option.low is not None or option.high is not None:
+        low = "-inf" if option.low is None else f"{option.low:g}"
+        high = "inf" if option.high is None else f"{option.high:g}"
+        rule += f" in {'(' if option.low_open else '['}{low}, {high}{')' if option.high_open else ']'}"
+    text = f"{rule}, default {option.default!r}"
+    return f"{text}: {option.doc}" if option.doc else text
+
+
+def _list_options(ids: list[str]) -> int:
+    from .registry import RESERVED_ENV_OPTIONS, algo_registry, env_registry
+
+    known = env_registry.ids() + algo_registry.ids()
+    for name in ids:
+        if name not in known and name not in env_registry.broken() and name not in algo_registry.broken():
+            close = difflib.get_close_matches(name, known, n=3, cutoff=0.6)
+            hint = f"; did you mean {', '.join(close)}?" if close else ""
+            raise BadInput(f"no env or algorithm {name!r}{hint} (see offbench list)")
+    for name in ids:
+        registry = env_registry if name in env_registry.ids() or name in env_registry.broken() else algo_registry
+        entry = registry.get(name)  # a broken id raises its one-line reason
+        kind = "env" if registry is env_registry else "algorithm"
+        print(f"{entry.id} ({kind}, from {registry.source(entry.id)}): {entry.description}")
+        schema = entry.option_schema()
+        if schema is None:
+            print("  options: not declared (its make(**options) checks them when the env is built)")
+        elif not schema:
+            print("  options: none")
+        else:
+            flag = "--env-opt KEY=VALUE" if kind == "env" else f"--algo-opt {entry.id}.KEY=VALUE"
+            print(f"  options ({flag}):")
+            for key, option in sorted(schema.items()):
+                if kind == "env" and key in RESERVED_ENV_OPTIONS:
+                    continue  # set by offbench itself (num_envs, seed, split, privileged)
+                print(f"    {key:<22} {_describe_option(option)}")
+    return 0
+
+
 def _cmd_list(args: argparse.Namespace) -> int:
     from .registry import algo_registry, env_registry
 
+    if args.ids:
+        return _list_options(args.ids)
     for title, registry in (("envs", env_registry), ("algorithms", algo_registry)):
         print(f"{title}:")
         for entry in registry.entries():
@@ -393,7 +438,12 @@ def _parser() -> argparse.ArgumentParser:
     evaluate.add_argument("run_dir")
     evaluate.set_defaults(func=_cmd_evaluate)
 
-    lst = sub.add_parser("list", help="list registered envs and algorithms (and broken plugins)")
+    lst = sub.add_parser(
+        "list", help="list registered envs and algorithms (and broken plugins), or the options of some",
+        description="Without ids: every registered env and algorithm, and broken or refused plugins. "
+        "With ids: each one's options, their kinds, ranges and defaults.",
+    )
+    lst.add_argument("ids", nargs="*", metavar="ID", help="show the options of these envs or algorithms")
     lst.set_defaults(func=_cmd_list)
 
     traces = sub.add_parser("traces", help="trace bank tools")

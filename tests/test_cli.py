@@ -88,6 +88,25 @@ def test_list_prints_registries():
         assert name in done.stdout
 
 
+def test_list_with_ids_shows_declared_options_and_refuses_unknown_ids(capsys):
+    assert main(["list", "threshold", "Faces-v0"]) == 0
+    out = capsys.readouterr().out
+    assert "threshold (algorithm, from offbench" in out and "--algo-opt threshold.KEY=VALUE" in out
+    assert "Faces-v0 (env, from offbench" in out and "--env-opt KEY=VALUE" in out
+    # every declared option of each entry is listed, with its kind
+    from offbench.registry import algo_registry, env_registry
+
+    for key, option in algo_registry.get("threshold").option_schema().items():
+        assert any(line.split()[:2] == [key, option.kind] for line in out.splitlines()), key
+    from offbench.registry import RESERVED_ENV_OPTIONS
+
+    env_keys = set(env_registry.get("Faces-v0").option_schema()) - set(RESERVED_ENV_OPTIONS)
+    assert env_keys and all(f"    {key} " in out for key in env_keys)
+    assert "    privileged " not in out  # reserved: offbench sets it, a user cannot
+    assert main(["list", "thresold"]) == 2
+    assert "did you mean threshold" in capsys.readouterr().err
+
+
 def _recompute_all_robot(frame: pd.DataFrame, meta: dict) -> pd.Series:
     """All-robot returns computed from the traces file alone (docs/dynamics.md, paper protocol)."""
     reward = meta["reward"]
