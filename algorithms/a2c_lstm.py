@@ -33,6 +33,7 @@ from .common import (
     frames_budget,
     learner_options,
     load_algo_config,
+    load_quick_frames,
     recurrent_env,
     save_weights,
     train_collector,
@@ -145,4 +146,5 @@ A2C_LSTM = AlgoEntry(
     env_defaults=_ENV_DEFAULTS,
     presets=_PRESETS,
     options=learner_options(_DEFAULTS),
+    quick_frames=load_quick_frames("a2c-lstm"),
 )

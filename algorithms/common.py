@@ -32,6 +32,7 @@ __all__ = [
     "TRAIN_FILE",
     "WeightsFileError",
     "load_algo_config",
+    "load_quick_frames",
     "learner_options",
     "frames_budget",
     "train_env",
@@ -63,6 +64,17 @@ def load_algo_config(name: str) -> tuple[dict[str, Any], dict[str, dict[str, Any
     text = resources.files("offbench.algorithms").joinpath("configs", f"{name}.toml").read_text()
     data = tomllib.loads(text)
     return dict(data.get("defaults", {})), dict(data.get("env", {})), dict(data.get("preset", {}))
+
+
+def load_quick_frames(name: str) -> int | None:
+    """The ``[quick] frames`` of ``algorithms/configs/<name>.toml``: the learner's quick budget
+    (``AlgoEntry.quick_frames``), or None when the file has no ``[quick]`` table."""
+    text = resources.files("offbench.algorithms").joinpath("configs", f"{name}.toml").read_text()
+    quick = tomllib.loads(text).get("quick", {})
+    unknown = sorted(set(quick) - {"frames"})
+    if unknown:
+        raise ValueError(f"configs/{name}.toml: [quick] takes frames only, got {', '.join(unknown)}")
+    return quick.get("frames")
 
 
 def _positive(kind: str, doc: str) -> Option:

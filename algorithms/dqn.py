@@ -27,6 +27,7 @@ from .common import (
     frames_budget,
     learner_options,
     load_algo_config,
+    load_quick_frames,
     save_weights,
     train_collector,
     train_env,
@@ -156,4 +157,5 @@ DQN = AlgoEntry(
     env_defaults=_ENV_DEFAULTS,
     presets=_PRESETS,
     options=learner_options(_DEFAULTS),
+    quick_frames=load_quick_frames("dqn"),
 )

@@ -26,6 +26,7 @@ from .common import (
     frames_budget,
     learner_options,
     load_algo_config,
+    load_quick_frames,
     recurrent_env,
     save_weights,
     train_collector,
@@ -122,6 +123,7 @@ PPO = AlgoEntry(
     env_defaults=_MLP_ENV,
     presets=_MLP_PRESETS,
     options=learner_options(_MLP_DEFAULTS),
+    quick_frames=load_quick_frames("ppo"),
 )
 PPO_LSTM = AlgoEntry(
     id="ppo-lstm",
@@ -135,4 +137,5 @@ PPO_LSTM = AlgoEntry(
     env_defaults=_LSTM_ENV,
     presets=_LSTM_PRESETS,
     options=learner_options(_LSTM_DEFAULTS),
+    quick_frames=load_quick_frames("ppo-lstm"),
 )

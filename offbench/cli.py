@@ -170,6 +170,22 @@ def _training_text(row) -> str:
     return text
 
 
+def _budget_line(grid: Any, learners: list[str]) -> str:
+    """The run header's line on the learners' training budget."""
+    if grid.budget == "quick":
+        frames = ", ".join(f"{a} {grid.train_options(a).get('frames', 0):,}" for a in learners)
+        extra = {k: v for k, v in grid.train.items() if k != "frames"}
+        budget = f"the QUICK budget (frames: {frames}" + "".join(f"; {k}={v:,}" for k, v in sorted(extra.items())) + ")"
+        hint = "; for each algorithm's full budget drop --quick (or run benchmarks/grids/full.toml)"
+    elif grid.train:
+        budget = f"a custom budget ({', '.join(f'{k}={v:,}' for k, v in sorted(grid.train.items()))}; the rest their defaults)"
+        hint = ""
+    else:
+        budget = "their full default budgets (algorithms/configs/<algo>.toml)"
+        hint = "; --quick trains each for its quick budget (AlgoEntry.quick_frames, about a minute)"
+    return f"learning algorithms ({', '.join(learners)}) train with {budget}{hint}"
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -195,17 +211,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             console.print(f"  note: 'all' leaves out the broken algorithm {name!r}: {reason}")
     learners = [a for a in grid.algo_ids() if algo_registry.get(a).learns]
     if learners:
-        train = grid.train_options()
-        if grid.budget == "quick":
-            budget = f"the QUICK budget ({', '.join(f'{k}={v:,}' for k, v in sorted(train.items()))})"
-            hint = "; for each algorithm's full budget drop --quick (or run benchmarks/grids/full.toml)"
-        elif train:
-            budget = f"a custom budget ({', '.join(f'{k}={v:,}' for k, v in sorted(train.items()))}; the rest their defaults)"
-            hint = ""
-        else:
-            budget = "their full default budgets (algorithms/configs/<algo>.toml)"
-            hint = "; --quick trains 250,000 frames each"
-        console.print(f"learning algorithms ({', '.join(learners)}) train with {budget}{hint}")
+        console.print(_budget_line(grid, learners))
 
     if plan.executor == "ray":
         where = f"the Ray cluster at {plan.address}" if plan.address else f"a local Ray with {plan.workers} CPU(s)"
@@ -419,7 +425,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--budget-fracs", help="evaluation budget fractions, each in (0, 1]")
     run.add_argument("--trials", type=int, help="trials per (trace, budget) (default: 4)")
     run.add_argument("--num-traces", type=int, help="test traces (default: 100)")
-    run.add_argument("--quick", action="store_true", help="train learners with the quick budget (250,000 frames)")
+    run.add_argument("--quick", action="store_true", help="train learners with their quick budgets (about a minute each on one core)")
     run.add_argument("--frames", type=int, help="training frames of every learning algorithm")
     run.add_argument("--time-limit", type=float, help="training seconds of every learning algorithm (a cap)")
     run.add_argument("--env-opt", action="append", metavar="KEY=VALUE", help="env option, e.g. reward=paper-text")

@@ -41,14 +41,22 @@ from .options import Option, OptionError
 from .pipeline import Cell
 from .registry import REFERENCE_IDS, algo_registry, env_registry
 
-__all__ = ["Grid", "load_grid", "DEFAULT_ENVS", "GridError", "QUICK_TRAIN", "TRAIN_BUDGETS"]
+__all__ = ["Grid", "load_grid", "DEFAULT_ENVS", "GridError", "QUICK_TRAIN", "TRAIN_BUDGETS", "quick_train"]
 
 #: The default benchmark's scenarios.
 DEFAULT_ENVS = ("Faces-v0", "Faces-Staged-v0")
 _KEYS = {"envs", "algos", "seeds", "out", "workers", "protocol", "env_options", "algo_options", "train"}
-#: The quick training budget of the default benchmark (``--quick``). A frame budget, not a time
-#: limit, so that the results do not depend on how busy the machine is.
+#: The quick training budget (``--quick``, the default benchmark) of a learner that does not set
+#: its own (``AlgoEntry.quick_frames``). A frame budget, not a time limit, so that the results do
+#: not depend on how busy the machine is.
 QUICK_TRAIN = {"frames": 250_000}
+
+
+def quick_train(entry: Any) -> dict[str, Any]:
+    """The training options of ``entry``'s quick budget: its ``quick_frames``, else :data:`QUICK_TRAIN`."""
+    if getattr(entry, "quick_frames", None) is not None:
+        return {"frames": int(entry.quick_frames)}
+    return dict(QUICK_TRAIN)
 #: Named training budgets: each algorithm's own default, or the quick one.
 TRAIN_BUDGETS = ("default", "quick")
 
@@ -77,7 +85,8 @@ class Grid:
         env_options: scenario options for every env.
         algo_options: per-algorithm config overrides.
         train: training budget overrides (``frames``, ``time_limit``) for every learner.
-        budget: ``"default"`` (each learner's own) or ``"quick"`` (:data:`QUICK_TRAIN`).
+        budget: ``"default"`` (each learner's own) or ``"quick"`` (each learner's quick budget,
+            :func:`quick_train`).
         out: results directory.
         workers: local worker processes.
     """
@@ -102,9 +111,10 @@ class Grid:
                     ids.append(item)
         return ids
 
-    def train_options(self) -> dict[str, Any]:
-        """The training-budget options every learner of the grid gets."""
-        base = dict(QUICK_TRAIN) if self.budget == "quick" else {}
+    def train_options(self, algo: str) -> dict[str, Any]:
+        """The training-budget options the learner ``algo`` gets in this grid: its quick budget
+        (with ``budget = "quick"``), then the grid's ``[train]`` keys."""
+        base = quick_train(algo_registry.get(algo)) if self.budget == "quick" else {}
         return {**base, **self.train}
 
     def cells(self, *, with_references: bool = True) -> list[Cell]:
@@ -146,7 +156,7 @@ class Grid:
     def _cell(self, env_id: str, algo: str, seed: int) -> Cell:
         options = dict(self.algo_options.get(algo, {}))
         if algo_registry.get(algo).learns:
-            options = {**self.train_options(), **options}
+            options = {**self.train_options(algo), **options}
         return Cell(
             env_id=env_id,
             algo=algo,

@@ -541,12 +541,12 @@ def _publish(staging: Path, run_dir: Path) -> None:
 
 def _train_budget(entry: AlgoEntry, cell: Cell, config: dict[str, Any]) -> dict[str, Any]:
     """The training budget a learner uses and its name: the default, the quick one, or custom."""
-    from .grid import QUICK_TRAIN
+    from .grid import quick_train
 
     given = {k: cell.algo_options[k] for k in ("frames", "time_limit") if k in cell.algo_options}
     if not given:
         name = "default"
-    elif given == QUICK_TRAIN:
+    elif given == quick_train(entry):
         name = "quick"
     else:
         name = "custom"

@@ -248,6 +248,9 @@ class AlgoEntry:
             fingerprinted for resume. None (the default for plugins) means train and val.
         sweep_size: ``sweep_size(config) -> int``: how many candidates the policy's tuning sweep
             plays; a sweep over 1,000 candidates needs the user's confirmation (``--yes``).
+        quick_frames: the learner's **quick** training budget in frames (``--quick`` and the
+            default benchmark), chosen so that it trains in about a minute on one core and is
+            seeded like the full budget; None: :data:`offbench.grid.QUICK_TRAIN` (250,000).
     """
 
     id: str
@@ -265,6 +268,7 @@ class AlgoEntry:
     load: Callable[[Any, Any], dict[str, Any]] | None = None
     splits: tuple[str, ...] | None = None
     sweep_size: Callable[[dict[str, Any]], int] | None = None
+    quick_frames: int | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.id, str) or not _ALGO_ID.match(self.id):
@@ -284,6 +288,13 @@ class AlgoEntry:
                     f"algorithm {self.id!r}: splits may name 'train' and 'val' only, got {bad}"
                 )
             object.__setattr__(self, "splits", tuple(self.splits))
+        if self.quick_frames is not None:
+            if self.train is None:
+                raise RegistrationError(f"algorithm {self.id!r}: quick_frames is for learners (it has no train)")
+            if isinstance(self.quick_frames, bool) or not isinstance(self.quick_frames, int) or self.quick_frames < 1:
+                raise RegistrationError(
+                    f"algorithm {self.id!r}: quick_frames must be a positive int, got {self.quick_frames!r}"
+                )
         _check_option_schema(self.id, self.options, env=False)
         unknown = sorted(set(self.options or {}) - set(self.defaults))
         if unknown:

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from offbench import api
 from offbench.building import resolve_algo_config
-from offbench.grid import QUICK_TRAIN
+from offbench.grid import QUICK_TRAIN, quick_train
 from offbench.pipeline import _train_budget
-from offbench.registry import algo_registry
+from offbench.registry import RegistrationError, algo_registry
 
 ROOT = Path(__file__).resolve().parents[1]
 LEARNERS = [e.id for e in algo_registry.entries() if e.learns]
@@ -43,7 +44,7 @@ def test_naming_a_learner_trains_it_with_its_full_default_budget(tmp_path, learn
 def test_quick_selects_the_quick_budget(tmp_path, learner):
     plan = api.plan(envs=["Faces-v0"], algos=[learner], seeds=[0], out=tmp_path, quick=True)
     config, name = _learner_configs(plan)[learner]
-    assert config["frames"] == QUICK_TRAIN["frames"] and name == "quick"
+    assert config["frames"] == quick_train(algo_registry.get(learner))["frames"] and name == "quick"
 
 
 def test_frames_and_time_limit_each_override_only_themselves(tmp_path, learner):
@@ -58,7 +59,7 @@ def test_frames_and_time_limit_each_override_only_themselves(tmp_path, learner):
         api.plan(envs=["Faces-v0"], algos=[learner], seeds=[0], out=tmp_path, quick=True, time_limit=50.0)
     )
     config, _ = quick_limited[learner]
-    assert config["frames"] == QUICK_TRAIN["frames"] and config["time_limit"] == 50.0
+    assert config["frames"] == quick_train(entry)["frames"] and config["time_limit"] == 50.0
 
 
 def test_the_default_benchmark_and_its_grid_file_use_the_quick_budget(tmp_path):
@@ -66,8 +67,42 @@ def test_the_default_benchmark_and_its_grid_file_use_the_quick_budget(tmp_path):
     assert default.budget == "quick" and default.seeds == [0, 1, 2]
     assert set(default.envs) == {"Faces-v0", "Faces-Staged-v0"} and default.algos == ["all"]
     from_file = api.make_grid(ROOT / "benchmarks" / "grids" / "default.toml")
-    assert from_file.budget == "quick" and from_file.train_options() == QUICK_TRAIN
+    assert from_file.budget == "quick"
     full = api.make_grid(ROOT / "benchmarks" / "grids" / "full.toml")
-    assert full.budget == "default" and full.train_options() == {}
+    assert full.budget == "default"
+    for algo in LEARNERS:
+        assert from_file.train_options(algo) == quick_train(algo_registry.get(algo))
+        assert full.train_options(algo) == {}
     # Naming an env or a policy leaves the default benchmark: full budgets.
     assert api.make_grid(envs=["Faces-v0"]).budget == "default"
+
+
+def test_each_learner_has_its_own_quick_budget_and_plugins_fall_back_to_quick_train():
+    for algo in LEARNERS:
+        entry = algo_registry.get(algo)
+        frames = quick_train(entry)["frames"]
+        assert 0 < frames <= entry.defaults["frames"]
+        if entry.quick_frames is not None:
+            assert frames == entry.quick_frames
+    plugin = replace(algo_registry.get(LEARNERS[0]), id="plugin-learner", quick_frames=None)
+    assert quick_train(plugin) == QUICK_TRAIN
+
+
+@pytest.mark.parametrize("bad", [0, -5, 2.5, True, "1000"])
+def test_a_bad_quick_budget_is_refused_at_registration(bad):
+    with pytest.raises(RegistrationError, match="quick_frames must be a positive int"):
+        replace(algo_registry.get(LEARNERS[0]), id="plugin-learner", quick_frames=bad)
+    with pytest.raises(RegistrationError, match="quick_frames is for learners"):
+        replace(algo_registry.get("all-robot"), id="plugin-policy", quick_frames=1000)
+
+
+def test_the_run_header_names_every_learners_quick_frames():
+    from offbench.cli import _budget_line
+
+    quick = api.make_grid(envs=["Faces-v0"], algos=LEARNERS, quick=True)
+    line = _budget_line(quick, LEARNERS)
+    expected = ", ".join(f"{a} {quick_train(algo_registry.get(a))['frames']:,}" for a in LEARNERS)
+    assert f"the QUICK budget (frames: {expected})" in line
+    capped = api.make_grid(envs=["Faces-v0"], algos=LEARNERS, quick=True, time_limit=50.0)
+    assert "; time_limit=50.0)" in _budget_line(capped, LEARNERS)
+    assert "full default budgets" in _budget_line(api.make_grid(envs=["Faces-v0"], algos=LEARNERS), LEARNERS)
