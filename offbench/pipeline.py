@@ -743,7 +743,10 @@ def run_grid(
             if on_done:
                 on_done(outcomes[i])
     else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_start, initargs=(os.getpid(),)
+        )
+        try:
             futures = {}
             for i, item in enumerate(items):
                 checked = item if isinstance(item, CheckedCell) else None
@@ -763,8 +766,42 @@ def run_grid(
                     )
                 if on_done:
                     on_done(outcomes[i])
+        except BaseException:  # KeyboardInterrupt, SystemExit from SIGTERM, a failing callback
+            _stop_pool(pool)
+            raise
+        pool.shutdown(wait=True)
     _sweep_staging(out)
     return [outcomes[i] for i in range(len(items))]
+
+
+def _worker_start(parent: int) -> None:
+    """Initialiser of local worker processes: end the worker when the run that started it is gone.
+
+    A run stopped by SIGKILL or SIGTERM cannot tell its pool to stop, and a worker would go on
+    training (minutes of CPU) for nobody. A daemon thread checks every second that the worker's
+    parent is still the run, and exits the worker otherwise. Finished cells are already published;
+    the cell in progress stays in staging and is rerun by the next run.
+    """
+    import threading
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(143)
+
+    threading.Thread(target=watch, name="offbench-parent-watch", daemon=True).start()
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop a pool now (the run was interrupted): cancel queued cells, end running workers."""
+    processes = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout=10)
 
 
 def _sweep_staging(out: Path) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import glob
 import os
 import signal
 import subprocess
@@ -9,6 +10,7 @@ import sys
 import time
 
 import pandas as pd
+import pytest
 
 from offbench.pipeline import cell_from_run, verify_episodes
 from offbench.results import load_episodes, read_run
@@ -84,3 +86,56 @@ def test_interrupt_keeps_finished_cells(tmp_path):
         assert "interrupted; finished cells are kept" in stderr and "Traceback" not in stderr
     assert _finished(out)
     assert os.path.isdir(out)
+
+
+def _children(pid):
+    """Process ids whose parent is ``pid`` (Linux /proc)."""
+    kids = []
+    for stat in glob.glob("/proc/[0-9]*/stat"):
+        try:
+            fields = open(stat).read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            kids.append(int(stat.split("/")[2]))
+    return kids
+
+
+def _alive(pid):
+    try:
+        state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads /proc to find the workers")
+@pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_a_stopped_parallel_run_leaves_no_worker_training_behind(tmp_path, how):
+    out = tmp_path / "stopped"
+    # Two learner cells long enough to be stopped mid-training, in two worker processes.
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "offbench.cli", "run", "--env", "Faces-v0", "--algo", "ppo", "--seeds", "0,1",
+         "--frames", "20000000", "--num-traces", "2", "--trials", "1", "--budget-fracs", "1.0",
+         "--workers", "2", "--quiet", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        staged = list((out / ".staging").glob("Faces-v0__ppo__*")) if (out / ".staging").is_dir() else []
+        if staged:
+            break
+        time.sleep(0.5)
+    workers = _children(proc.pid)
+    assert proc.poll() is None and workers, "the run should be training in its workers"
+    proc.send_signal(how)
+    _, stderr = proc.communicate(timeout=120)
+    if how == signal.SIGTERM:
+        assert proc.returncode == 143 and "terminated; finished cells are kept" in stderr, stderr
+        assert "Traceback" not in stderr
+    deadline = time.time() + 30
+    while time.time() < deadline and any(_alive(pid) for pid in workers):
+        time.sleep(0.5)
+    assert not [pid for pid in workers if _alive(pid)], "workers went on after the run was stopped"
+    # Nothing unfinished was published as a result.
+    assert not [p for p in out.glob("Faces-v0__ppo__*/run.json") if (read_run(p.parent) or {}).get("status") == "ok"]
