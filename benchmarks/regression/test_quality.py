@@ -4,7 +4,7 @@
     python -m benchmarks.regression.compare .benchmarks/slow.json
 
 Every learning algorithm of the registry is trained on Faces-v0 with seed 0 and the default
-benchmark's quick budget (250,000 frames), as ``offbench run --quick`` does, and evaluated on the
+benchmark's quick budget (each learner's own, ``AlgoEntry.quick_frames``), as ``offbench run --quick`` does, and evaluated on the
 paper's protocol (2,000 paired episodes); ``quality_score[<algo>]`` is its mean normalised score.
 The time limit is raised (``--time-limit 3600``) so that only the frame budget ends training.
 Training is seeded, so on one machine the score is the same on every run (the compare table then
@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 import offbench
-from offbench.grid import QUICK_TRAIN
+from offbench.grid import quick_train
 from offbench.registry import REFERENCE_IDS, algo_registry
 from offbench.results import read_run
 
@@ -62,7 +62,7 @@ def test_quick_score(benchmark, algo: str, results_dir: Path) -> None:
     outcome = next(o for o in result.outcomes if o.cell.algo == algo)
     run = read_run(outcome.run_dir)
     train, budget = run["train"], run["train_budget"]
-    assert budget["frames"] == QUICK_TRAIN["frames"]
+    assert budget["frames"] == quick_train(algo_registry.get(algo))["frames"]
     # Training stops at its time limit only once the limit has passed; a run cut short that way
     # would score what this machine managed to train, not what the frame budget gives.
     assert train["seconds"] < TIME_LIMIT, (
