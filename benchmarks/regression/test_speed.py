@@ -32,7 +32,7 @@ import offbench
 from offbench.baselines.heuristics import RandomPolicy
 from offbench.baselines.oracle_dp import solve_oracle
 from offbench.envs.network import FixedBudget
-from offbench.evaluation import EvalProtocol
+from offbench.evaluation import EvalProtocol, link_keys
 from offbench.registry import algo_registry, env_registry
 from offbench.results import load_episodes
 
@@ -106,18 +106,26 @@ def test_oracle_time(benchmark, env_id: str) -> None:
     benchmark.group = "oracle"
     protocol = EvalProtocol()
     env = offbench.make_env(env_id, num_envs=1, split="test", privileged=True)
-    if not isinstance(env.network, FixedBudget):
-        pytest.skip(f"{env_id}: solve_oracle models the fixed budget, this scenario has {type(env.network).__name__}")
-    rows, _, budgets = protocol.trial_schedule(env.horizon)
-    rows, budgets = rows.repeat(protocol.trials), budgets.repeat(protocol.trials)
+    if not isinstance(env.budget_model, FixedBudget):
+        pytest.skip(f"{env_id}: solve_oracle models the fixed budget, this scenario has "
+                    f"{type(env.budget_model).__name__}")
+    trial_rows, _, trial_budgets = protocol.trial_schedule(env.horizon)
+    rows, budgets = trial_rows.repeat(protocol.trials), trial_budgets.repeat(protocol.trials)
     trace = env.episode_trace(rows)
+    # The link each episode meets, as the evaluation draws it (per trace and trial); it is the
+    # env's dynamics, computed outside the timed part.
+    plan = None
+    if not env.instant_link:
+        trace_ids = env.bank.trace_ids[trial_rows]
+        keys = torch.cat([link_keys(trace_ids, trial) for trial in range(protocol.trials)])
+        plan = env.episode_link(rows, keys)
     reference = BackwardInductionReference(rows.numel(), horizon=env.horizon)
 
     def solve():
         return solve_oracle(
             trace["label"], trace["robot_pred"], trace["robot_conf"], trace["cloud_pred"], trace["cloud_conf"],
             budgets, reward=env.reward_model, num_classes=env.bank.num_classes, protocol=env.protocol,
-            initial_cloud_label=env.initial_cloud_label,
+            initial_cloud_label=env.initial_cloud_label, link=plan,
         )
 
     paired = time_against_reference(benchmark, solve, reference.run, rounds=ROUNDS)
