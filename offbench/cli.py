@@ -193,8 +193,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from . import api
+    from .pipeline import quiet_torchrl
     from .registry import algo_registry, env_registry
 
+    quiet_torchrl()
     # Logs and CI have no terminal width; a fixed one keeps the table readable there.
     console = Console(width=None if sys.stdout.isatty() else 160)
     kwargs = _grid_arguments(args)

@@ -774,6 +774,15 @@ def run_grid(
     return [outcomes[i] for i in range(len(items))]
 
 
+def quiet_torchrl() -> None:
+    """Keep TorchRL's INFO lines (e.g. "Initialized LazyTensorStorage") out of a run's output,
+    unless the user chose a level with TorchRL's own ``RL_LOGGING_LEVEL``."""
+    if "RL_LOGGING_LEVEL" not in os.environ:
+        import logging
+
+        logging.getLogger("torchrl").setLevel(logging.WARNING)
+
+
 def _worker_start(parent: int) -> None:
     """Initialiser of local worker processes: end the worker when the run that started it is gone.
 
@@ -783,6 +792,8 @@ def _worker_start(parent: int) -> None:
     the cell in progress stays in staging and is rerun by the next run.
     """
     import threading
+
+    quiet_torchrl()
 
     def watch() -> None:
         while True:
