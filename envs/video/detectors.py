@@ -22,6 +22,7 @@ a missing package fails with a one-line :class:`VideoExtraMissing` naming the in
 
 from __future__ import annotations
 
+import abc
 import hashlib
 import importlib
 import time
@@ -143,7 +144,7 @@ def _keep(boxes: np.ndarray, scores: np.ndarray, frame_height: int, seconds: flo
     return Detections(boxes[big], scores[big], seconds)
 
 
-class FaceDetector:
+class FaceDetector(abc.ABC):
     """A face detector on working frames.
 
     Attributes:
@@ -154,13 +155,13 @@ class FaceDetector:
     name = "detector"
     role = "voter"
 
+    @abc.abstractmethod
     def detect(self, frame_bgr: np.ndarray) -> Detections:
         """Faces in a working frame (BGR ``uint8``, :data:`WORKING_HEIGHT` rows)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def describe(self) -> dict[str, Any]:
         """What this detector is: package, version, model file and its digest, licence, settings."""
-        raise NotImplementedError
 
 
 class _HaarCascade(FaceDetector):
