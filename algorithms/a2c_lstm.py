@@ -66,7 +66,7 @@ def train_a2c(ctx: BuildContext, policy: RecurrentActorCritic, run_dir: Path) ->
     num_envs = int(cfg["num_envs"])
     env = wrap_env(train_env(ctx, cfg), policy).append_transform(RewardSum())
     total_frames = frames_budget(cfg)
-    collector = train_collector(env, policy.collector_policy(), num_envs * int(cfg["rollout"]), total_frames)
+    collector = train_collector(env, policy.training_policy(), num_envs * int(cfg["rollout"]), total_frames)
     # An LSTM critic cannot be vmapped over the batch. shifted=True evaluates it once over each
     # row plus its last next-observation (every Faces episode ends by termination, so no step needs
     # a separate next value).

@@ -103,11 +103,8 @@ def train_dqn(ctx: BuildContext, policy: QPolicy, run_dir: Path) -> dict[str, An
         total_frames,
         init_random_frames=init_random_frames,
     )
-    buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(int(cfg["buffer_size"])),
-        sampler=RandomSampler(),
-        batch_size=int(cfg["batch_size"]),
-    )
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(int(cfg["buffer_size"])), sampler=RandomSampler())
+    batch_size = int(cfg["batch_size"])
     loss = DQNLoss(policy.qnet, delay_value=True, double_dqn=True, loss_function="smooth_l1",
                    action_space=env.action_spec_unbatched)
     loss.make_value_estimator(gamma=cfg["gamma"])
@@ -124,8 +121,10 @@ def train_dqn(ctx: BuildContext, policy: QPolicy, run_dir: Path) -> dict[str, An
             buffer.extend(batch.select(*TRANSITION_KEYS).reshape(-1))
             explore.step()
             if frames >= init_random_frames:
-                for _ in range(updates_per_batch):
-                    terms = loss(buffer.sample())
+                # The buffer does not change during a batch's updates, so their minibatches are drawn
+                # in one call: the same indices as one draw per update, without the per-call cost.
+                for minibatch in buffer.sample(batch_size * updates_per_batch).split(batch_size):
+                    terms = loss(minibatch)
                     value = terms["loss"]
                     optimizer.zero_grad()
                     value.backward()

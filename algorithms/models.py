@@ -10,8 +10,10 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import torch
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
+from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import LSTMModule, MaskedCategorical, ProbabilisticActor, ValueOperator
 
 __all__ = [
@@ -21,6 +23,7 @@ __all__ = [
     "masked_actor",
     "MLPActorCritic",
     "RecurrentActorCritic",
+    "RecurrentCollectorPolicy",
 ]
 
 #: Actions of every offloading env: reuse robot, reuse cloud, query robot, query cloud.
@@ -110,6 +113,10 @@ class MLPActorCritic(TensorDictModuleBase):
         """The module the collector runs: the actor (an MLP critic keeps no state)."""
         return self.actor
 
+    def training_policy(self) -> TensorDictModuleBase:
+        """What the training collector runs: the actor."""
+        return self.actor
+
 
 class RecurrentActorCritic(TensorDictModuleBase):
     """Separate LSTM actor and LSTM critic (the paper's architecture); acting runs the actor only.
@@ -149,5 +156,85 @@ class RecurrentActorCritic(TensorDictModuleBase):
     def collector_policy(self) -> TensorDictSequential:
         """The actor and the critic's LSTM: the collector records the critic's hidden state at every
         step (a batch can start in the middle of an episode), but its value head is left for the
-        learner, which recomputes every value anyway."""
+        learner, which recomputes every value anyway.
+
+        This is the reference composition of TorchRL modules; training collects with
+        :meth:`training_policy`, which computes the same outputs in one forward.
+        """
         return TensorDictSequential(self.actor, self.critic_trunk)
+
+    def training_policy(self) -> "RecurrentCollectorPolicy":
+        """What the training collector runs: :meth:`collector_policy` in one forward (same weights,
+        same keys, same random draws)."""
+        return RecurrentCollectorPolicy(self)
+
+
+class RecurrentCollectorPolicy(TensorDictModuleBase):
+    """:meth:`RecurrentActorCritic.collector_policy` as one module, for the training collector.
+
+    One step of an LSTM over a batch of envs is a single ``torch.lstm`` call, but through
+    ``TensorDictSequential(ProbabilisticActor(LSTMModule, ...), LSTMModule)`` it costs about five
+    times that in per-step tensordict work (reshapes, key lookups, checks), which made collection
+    most of a training iteration. This module reads the same keys, runs the same ``nn.LSTM`` and
+    head modules (shared, not copied: weight updates reach it at once), zeroes the hidden states of
+    envs at ``is_init`` as ``LSTMModule`` does, samples the same ``MaskedCategorical`` and writes the
+    same keys, so a batch it collects is what the reference modules collect from the same seed
+    (tests/test_models.py checks that key by key).
+
+    It only samples (the collector's ``ExplorationType.RANDOM``); under any other exploration type
+    it runs the reference modules.
+    """
+
+    def __init__(self, model: RecurrentActorCritic) -> None:
+        super().__init__()
+        self.reference = model.collector_policy()
+        self.actor_lstm = next(m for m in model.actor.modules() if isinstance(m, LSTMModule)).lstm
+        self.actor_head = next(
+            m for m in model.actor.modules() if isinstance(m, TensorDictModule) and m.out_keys == ["logits"]
+        ).module
+        self.critic_lstm = model.critic_trunk.lstm
+        self.in_keys = ["observation", "action_mask", "is_init", "actor_h", "actor_c", "critic_h", "critic_c"]
+        self.out_keys = [
+            "actor_embed",
+            ("next", "actor_h"),
+            ("next", "actor_c"),
+            "logits",
+            "action",
+            "action_log_prob",
+            "critic_embed",
+            ("next", "critic_h"),
+            ("next", "critic_c"),
+        ]
+
+    @staticmethod
+    def _step(lstm: nn.LSTM, x: torch.Tensor, h: torch.Tensor, c: torch.Tensor, fresh: torch.Tensor):
+        # Hidden states are stored [envs, layers, width]; nn.LSTM takes [layers, envs, width].
+        h = torch.where(fresh, torch.zeros_like(h), h).transpose(0, 1).contiguous()
+        c = torch.where(fresh, torch.zeros_like(c), c).transpose(0, 1).contiguous()
+        y, (h, c) = lstm(x, (h, c))
+        return y.squeeze(1), h.transpose(0, 1), c.transpose(0, 1)
+
+    def forward(self, tensordict):
+        if exploration_type() is not ExplorationType.RANDOM or tensordict.ndim != 1:
+            return self.reference(tensordict)
+        x = tensordict.get("observation").unsqueeze(1)
+        fresh = tensordict.get("is_init").reshape(-1, 1, 1)
+        actor_embed, actor_h, actor_c = self._step(
+            self.actor_lstm, x, tensordict.get("actor_h"), tensordict.get("actor_c"), fresh
+        )
+        critic_embed, critic_h, critic_c = self._step(
+            self.critic_lstm, x, tensordict.get("critic_h"), tensordict.get("critic_c"), fresh
+        )
+        logits = self.actor_head(actor_embed)
+        dist = MaskedCategorical(logits=logits, mask=tensordict.get("action_mask"))
+        action = dist.sample()
+        tensordict.set("actor_embed", actor_embed)
+        tensordict.set(("next", "actor_h"), actor_h)
+        tensordict.set(("next", "actor_c"), actor_c)
+        tensordict.set("logits", logits)
+        tensordict.set("action", action)
+        tensordict.set("action_log_prob", dist.log_prob(action))
+        tensordict.set("critic_embed", critic_embed)
+        tensordict.set(("next", "critic_h"), critic_h)
+        tensordict.set(("next", "critic_c"), critic_c)
+        return tensordict

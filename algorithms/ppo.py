@@ -59,7 +59,7 @@ def train_ppo(ctx: BuildContext, policy: MLPActorCritic | RecurrentActorCritic, 
     env = _wrap_lstm(env, policy) if recurrent else TransformedEnv(env)
     env.append_transform(RewardSum())
     total_frames = frames_budget(cfg)
-    collector = train_collector(env, policy.collector_policy(), num_envs * int(cfg["rollout"]), total_frames)
+    collector = train_collector(env, policy.training_policy(), num_envs * int(cfg["rollout"]), total_frames)
     # One critic call per row (plus its last next-observation): Faces episodes end by termination.
     advantage = GAE(
         gamma=cfg["gamma"], lmbda=cfg["lmbda"], value_network=policy.critic, deactivate_vmap=recurrent, shifted=True

@@ -276,6 +276,86 @@ def test_recurrent_state_is_reset_between_episodes(algo):
     assert torch.count_nonzero(data[:, env.horizon - 1]["actor_h"]) > 0
 
 
+@pytest.mark.parametrize("env_id", ["Faces-Staged-v0", "Lidar-Shared-v0"])
+def test_the_training_collector_policy_collects_what_the_reference_modules_collect(env_id):
+    """RecurrentActorCritic.training_policy() (one forward) against collector_policy() (the TorchRL
+    composition): from one seed, every key of every collected batch is equal, bit for bit, across
+    episode ends (is_init) and batch boundaries, and after a weight update."""
+    from torchrl.envs import RewardSum
+
+    from offbench.algorithms.common import recurrent_env, train_collector
+    from offbench.algorithms.models import RecurrentActorCritic
+
+    def collect(fast: bool) -> list:
+        torch.manual_seed(0)
+        env = offbench.make_env(env_id, num_envs=16, seed=1, split="train")
+        model = RecurrentActorCritic(env, 16, 16)
+        played = recurrent_env(env, model.collector_policy()).append_transform(RewardSum())
+        module = model.training_policy() if fast else model.collector_policy()
+        collector = train_collector(played, module, 16 * 30, 16 * 30 * 4)
+        batches = []
+        for i, batch in enumerate(collector):
+            batches.append(batch.clone())
+            if i == 1:
+                with torch.no_grad():
+                    for parameter in model.parameters():
+                        parameter.add_(0.05 * torch.randn_like(parameter))
+                collector.update_policy_weights_()
+        collector.shutdown()
+        return batches
+
+    reference, fast = collect(False), collect(True)
+    assert len(reference) == len(fast) == 4
+    assert any(bool(b["is_init"][:, 1:].any()) for b in reference), "no episode ended inside a batch"
+    for a, b in zip(reference, fast):
+        keys = set(a.keys(True, True))
+        assert keys == set(b.keys(True, True))
+        for key in keys:
+            assert torch.equal(a[key], b[key]), key
+
+
+def test_the_training_collector_policy_defers_to_the_reference_outside_sampling():
+    from offbench.algorithms.models import RecurrentActorCritic
+    from offbench.algorithms.common import recurrent_env
+
+    env = offbench.make_env("Faces-v0", num_envs=4, seed=0, split="train")
+    model = RecurrentActorCritic(env, 8, 8)
+    played = recurrent_env(env, model.collector_policy())
+    td = played.reset()
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        a = model.training_policy()(td.clone())
+        b = model.collector_policy()(td.clone())
+    assert torch.equal(a["action"], b["action"])
+    assert torch.equal(a["action"], a["logits"].masked_fill(~a["action_mask"], -float("inf")).argmax(-1))
+
+
+
+def test_the_training_collector_policy_zeroes_the_state_of_fresh_episodes():
+    """Given stale hidden states, envs flagged is_init start from zeros, as with LSTMModule."""
+    from offbench.algorithms.models import RecurrentActorCritic
+    from offbench.algorithms.common import recurrent_env
+
+    env = offbench.make_env("Faces-v0", num_envs=6, seed=0, split="train")
+    model = RecurrentActorCritic(env, 8, 8)
+    td = recurrent_env(env, model.collector_policy()).reset()
+    for key in ("actor_h", "actor_c", "critic_h", "critic_c"):
+        td.set(key, torch.randn_like(td.get(key)))
+    td.set("is_init", torch.tensor([True, False, True, False, False, True]).unsqueeze(-1))
+    outputs = []
+    for module in (model.training_policy(), model.collector_policy()):
+        torch.manual_seed(0)
+        with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+            outputs.append(module(td.clone()))
+    fast, reference = outputs
+    for key in ("action", "action_log_prob", "logits", ("next", "actor_h"), ("next", "critic_c"), "critic_embed"):
+        assert torch.allclose(fast[key], reference[key], atol=1e-6), key
+    stale = td.clone()
+    stale.set("is_init", torch.zeros_like(td.get("is_init")))
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        ignored = model.training_policy()(stale)
+    assert not torch.allclose(ignored["logits"][0], fast["logits"][0])
+
+
 def test_learning_moves_the_score_on_an_easy_variant(tmp_path):
     """Long segments (one face per episode) make "ask the cloud once, then reuse" easy to learn."""
     easy = {"segment_mean": 200.0, "horizon": 20}
