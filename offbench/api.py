@@ -25,7 +25,7 @@ from typing import Any
 import pandas as pd
 
 from .evaluation import EvalProtocol
-from .grid import Grid, GridError, load_grid
+from .grid import Grid, GridError, available_cpus, load_grid, parse_workers
 from .pipeline import Cell, CellOutcome, CheckedCell, check_cells, run_grid
 from .registry import REFERENCE_IDS
 from .results import EPISODES_FILE, ResultsError
@@ -99,7 +99,7 @@ def make_grid(
     algos: Sequence[str] | None = None,
     seeds: Sequence[int] | None = None,
     out: str | Path | None = None,
-    workers: int | None = None,
+    workers: int | str | None = None,
     num_traces: int | None = None,
     budget_fracs: Sequence[float] | None = None,
     trials: int | None = None,
@@ -123,7 +123,9 @@ def make_grid(
         base = load_grid(grid)
     else:
         default = envs is None and algos is None
-        base = Grid(seeds=[0, 1, 2], budget="quick" if default else "default")
+        # The default benchmark uses every CPU the process may use; a run of chosen ids one process.
+        base = Grid(seeds=[0, 1, 2], budget="quick" if default else "default",
+                    workers=available_cpus() if default else 1)
     if envs is not None:
         base.envs = list(envs)
     if algos is not None:
@@ -138,7 +140,7 @@ def make_grid(
             raise GridError("the results directory (--out) is empty")
         base.out = str(out)
     if workers is not None:
-        base.workers = _positive_int("workers", workers)
+        base.workers = parse_workers(workers)
     protocol = {}
     if num_traces is not None:
         protocol["num_traces"] = _positive_int("num_traces", num_traces)
@@ -214,7 +216,7 @@ def _plan(
         if not all(isinstance(c, Cell) for c in cells):
             raise GridError("run() takes a grid file, a Grid or a list of Cells")
         out = Path(overrides.pop("out", None) or "results")
-        workers = _positive_int("workers", overrides.pop("workers", None) or 1)
+        workers = parse_workers(overrides.pop("workers", None) or 1)
         if overrides:
             raise GridError(f"with a list of cells, run() takes no {', '.join(sorted(overrides))}")
         _check_out_dir(out)

@@ -87,7 +87,12 @@ def _grid_arguments(args: argparse.Namespace) -> dict[str, Any]:
         if not args.out.strip():
             raise BadInput("--out is empty")
         kwargs["out"] = args.out
-    for name in ("workers", "num_traces", "trials", "frames"):
+    if args.workers is not None:
+        value = args.workers.strip().lower()
+        if value != "auto" and not (value.isdigit() and int(value) >= 1):
+            raise BadInput(f"--workers must be >= 1 or auto, got {args.workers!r}")
+        kwargs["workers"] = value if value == "auto" else int(value)
+    for name in ("num_traces", "trials", "frames"):
         value = getattr(args, name)
         if value is not None:
             if value < 1:
@@ -220,6 +225,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if plan.executor == "ray":
         where = f"the Ray cluster at {plan.address}" if plan.address else f"a local Ray with {plan.workers} CPU(s)"
         console.print(f"executor: ray, on {where}; every node must see {plan.out}")
+    elif plan.workers > 1 and len(plan.cells) > 1:
+        console.print(f"{min(plan.workers, len(plan.cells))} worker processes, longest cells first "
+                      "(--workers 1 for one process with progress bars)")
     progress_bars = plan.workers == 1 and plan.executor == "local" and not args.quiet
     started = time.perf_counter()
     with Progress(
@@ -422,7 +430,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--algo", help="comma-separated algorithm ids, or 'all' (default: all)")
     run.add_argument("--seeds", help="comma-separated seeds (default: 0,1,2)")
     run.add_argument("--out", help="results directory (default: results)")
-    run.add_argument("--workers", type=int, help="local worker processes, or the CPUs of a local Ray (default: 1)")
+    run.add_argument("--workers", help="local worker processes, or the CPUs of a local Ray; auto: every CPU this "
+                     "process may use (default: auto for the default benchmark, else 1 or the grid file's)")
     run.add_argument("--executor", choices=["local", "ray"], default="local",
                      help="run cells locally (default) or as Ray tasks (needs the ray extra)")
     run.add_argument("--address", help="with --executor ray: an existing cluster, e.g. auto (default: start a local Ray)")

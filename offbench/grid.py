@@ -6,7 +6,7 @@ A grid file looks like ``benchmarks/grids/default.toml``::
     algos = "all"                 # required: a list of ids, or "all"
     seeds = [0, 1, 2]             # optional (default [0])
     out = "results"               # optional
-    workers = 1                   # optional
+    workers = "auto"              # optional: a number, or "auto" (the CPUs this process may use)
 
     [protocol]                    # optional; the paper's protocol by default
     num_traces = 100
@@ -31,6 +31,7 @@ per-env options are checked against their declarations before any work starts.
 
 from __future__ import annotations
 
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,7 +42,17 @@ from .options import Option, OptionError
 from .pipeline import Cell
 from .registry import REFERENCE_IDS, algo_registry, env_registry
 
-__all__ = ["Grid", "load_grid", "DEFAULT_ENVS", "GridError", "QUICK_TRAIN", "TRAIN_BUDGETS", "quick_train"]
+__all__ = [
+    "Grid",
+    "load_grid",
+    "DEFAULT_ENVS",
+    "GridError",
+    "QUICK_TRAIN",
+    "TRAIN_BUDGETS",
+    "quick_train",
+    "available_cpus",
+    "parse_workers",
+]
 
 #: The default benchmark's scenarios.
 DEFAULT_ENVS = ("Faces-v0", "Faces-Staged-v0")
@@ -50,6 +61,33 @@ _KEYS = {"envs", "algos", "seeds", "out", "workers", "protocol", "env_options", 
 #: its own (``AlgoEntry.quick_frames``). A frame budget, not a time limit, so that the results do
 #: not depend on how busy the machine is.
 QUICK_TRAIN = {"frames": 250_000}
+
+
+def available_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one): what
+    ``workers = "auto"`` means."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # no affinity masks (macOS, Windows)
+        return max(1, os.cpu_count() or 1)
+
+
+def parse_workers(value: Any, what: str = "workers") -> int:
+    """A worker count: an integer >= 1, or ``"auto"`` for :func:`available_cpus`.
+
+    Raises:
+        GridError: naming ``what`` and the value.
+    """
+    if isinstance(value, str) and value.strip().lower() == "auto":
+        return available_cpus()
+    if isinstance(value, str):
+        try:
+            value = int(value.strip())
+        except ValueError:
+            raise GridError(f"{what} must be an integer >= 1 or auto, got {value!r}") from None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise GridError(f"{what} must be an integer >= 1 or auto, got {value!r}")
+    return value
 
 
 def quick_train(entry: Any) -> dict[str, Any]:
@@ -88,7 +126,7 @@ class Grid:
         budget: ``"default"`` (each learner's own) or ``"quick"`` (each learner's quick budget,
             :func:`quick_train`).
         out: results directory.
-        workers: local worker processes.
+        workers: local worker processes (a grid file's ``"auto"`` is :func:`available_cpus`).
     """
 
     envs: list[str] = field(default_factory=lambda: list(DEFAULT_ENVS))
@@ -212,7 +250,7 @@ def load_grid(path: str | Path) -> Grid:
     if "out" in data:
         grid.out = _check(path, "out", Option("path"), data["out"])
     if "workers" in data:
-        grid.workers = _check(path, "workers", Option("int", low=1), data["workers"])
+        grid.workers = parse_workers(data["workers"], f"{path}: workers")
     for key in ("protocol", "env_options", "algo_options", "train"):
         if key in data and not isinstance(data[key], dict):
             raise GridError(f"{path}: [{key}] must be a table")

@@ -246,6 +246,34 @@ def _estimate_seconds(entry: AlgoEntry, config: dict[str, Any]) -> float:
     return seconds
 
 
+def dispatch_order(items: list[Cell | CheckedCell]) -> list[int]:
+    """Positions of ``items`` in the order a parallel run starts them: longest expected first.
+
+    Workers take cells in this order, so the long training cells start early and the many short
+    ones fill the gaps at the end instead of leaving a worker idle beside the last long cell
+    (longest-processing-time-first scheduling). Ties keep the grid's order. Results do not depend
+    on the order: every cell seeds everything from its own seed.
+    """
+
+    def expected(i: int) -> float:
+        item = items[i]
+        cell = item.cell if isinstance(item, CheckedCell) else item
+        try:
+            entry = algo_registry.get(cell.algo)
+        except Exception:  # an unknown or broken id fails in its cell, with its reason
+            return 0.0
+        if isinstance(item, CheckedCell):
+            config = dict(item.fingerprint.get("algo_config") or {})
+        else:
+            config = {**entry.defaults, **dict(cell.algo_options)}
+        try:
+            return _estimate_seconds(entry, config)
+        except (TypeError, ValueError):
+            return 0.0
+
+    return sorted(range(len(items)), key=lambda i: -expected(i))
+
+
 def _duration(seconds: float) -> str:
     if seconds < 120:
         return f"{seconds:.0f} s"
@@ -728,7 +756,8 @@ def run_grid(
     if executor == "ray":
         from .ray_executor import run_on_ray
 
-        outcomes = run_on_ray(items, out, resume=resume, on_done=on_done, workers=workers, address=address)
+        outcomes = run_on_ray(items, out, resume=resume, on_done=on_done, workers=workers, address=address,
+                              order=dispatch_order(items))
         _sweep_staging(out)
         return [outcomes[i] for i in range(len(items))]
 
@@ -748,7 +777,8 @@ def run_grid(
         )
         try:
             futures = {}
-            for i, item in enumerate(items):
+            for i in dispatch_order(items):
+                item = items[i]
                 checked = item if isinstance(item, CheckedCell) else None
                 if checked is not None:
                     futures[pool.submit(_run_checked, checked, str(out), resume)] = i

@@ -51,6 +51,7 @@ def run_on_ray(
     on_done: Callable[[Any], None] | None,
     workers: int,
     address: str | None,
+    order: list[int] | None = None,
 ) -> dict[int, Any]:
     """Run cells as Ray tasks and return their outcomes by position.
 
@@ -61,6 +62,7 @@ def run_on_ray(
         on_done: called with each outcome as it completes.
         workers: CPUs of the local Ray started when ``address`` is None.
         address: an existing cluster (``"auto"`` or ``"host:port"``), or None.
+        order: positions of ``items`` in the order to submit them (default: as given).
     """
     from .pipeline import CellOutcome, CheckedCell
 
@@ -75,7 +77,8 @@ def run_on_ray(
         ray.init(**options)
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(_task)
-        pending = {remote.remote(item, str(out), resume): i for i, item in enumerate(items)}
+        positions = range(len(items)) if order is None else order
+        pending = {remote.remote(items[i], str(out), resume): i for i in positions}
         outcomes: dict[int, Any] = {}
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)

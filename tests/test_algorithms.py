@@ -99,6 +99,11 @@ def test_the_paper_preset_is_the_papers_architecture_and_settings():
     policy = entry.build(ctx)
     shapes = {name: tuple(p.shape) for name, p in policy.actor.named_parameters()}
     assert (256, 64) in shapes.values() and (4 * 64, 64) in shapes.values()  # FC(256) after LSTM(64)
+    # Per-env overrides of the tuned settings (a2c-lstm's entropy bonus on Faces-Staged-v0) do not
+    # reach the paper's preset.
+    staged = resolve_algo_config(entry, {"preset": "paper"}, "Faces-Staged-v0")
+    assert staged == paper and paper["entropy_coeff"] == 0.01
+    assert resolve_algo_config(entry, {}, "Faces-Staged-v0")["entropy_coeff"] > 0.01
     with pytest.raises(ValueError, match="option 'preset' must be one of paper, tuned, got 'fast'"):
         resolve_algo_config(entry, {"preset": "fast"}, "Faces-v0")
 
@@ -327,7 +332,6 @@ def test_the_training_collector_policy_defers_to_the_reference_outside_sampling(
         b = model.collector_policy()(td.clone())
     assert torch.equal(a["action"], b["action"])
     assert torch.equal(a["action"], a["logits"].masked_fill(~a["action_mask"], -float("inf")).argmax(-1))
-
 
 
 def test_the_training_collector_policy_zeroes_the_state_of_fresh_episodes():

@@ -81,6 +81,29 @@ def test_bad_grid_files(tmp_path):
     assert done.returncode == 2 and "unknown key(s) envz" in done.stderr
 
 
+def test_workers_auto_is_every_cpu_of_the_process_and_bad_counts_are_refused(tmp_path):
+    from offbench import api
+    from offbench.grid import GridError, available_cpus, load_grid
+
+    grid = tmp_path / "grid.toml"
+    grid.write_text('envs = ["Faces-v0"]\nalgos = ["all-robot"]\nworkers = "auto"\n')
+    assert load_grid(grid).workers == available_cpus() >= 1
+    for bad in ("0", '"many"', "true", "1.5"):
+        grid.write_text(f'envs = ["Faces-v0"]\nalgos = ["all-robot"]\nworkers = {bad}\n')
+        with pytest.raises(GridError, match="workers must be an integer >= 1 or auto"):
+            load_grid(grid)
+    # The default benchmark (no ids, no grid file) runs on every CPU; chosen ids in one process.
+    assert api.make_grid().workers == available_cpus()
+    assert api.make_grid(envs=["Faces-v0"], algos=["all-robot"]).workers == 1
+    assert api.make_grid(envs=["Faces-v0"], algos=["all-robot"], workers="auto").workers == available_cpus()
+    done = _offbench("run", "--env", "Faces-v0", "--algo", "all-robot", "--workers", "two", "--out", str(tmp_path / "o"))
+    assert done.returncode == 2 and done.stderr.strip() == "offbench: error: --workers must be >= 1 or auto, got 'two'"
+    protocol = ["--num-traces", "2", "--budget-fracs", "1.0", "--trials", "1", "--quiet"]
+    assert main(["run", "--env", "Faces-v0", "--algo", "all-cloud", "--workers", "auto", "--out", str(tmp_path / "r"),
+                 *protocol]) == 0
+    assert set(load_episodes(tmp_path / "r")[0].algo) == {"all-cloud", "all-robot", "oracle"}
+
+
 def test_list_prints_registries():
     done = _offbench("list")
     assert done.returncode == 0

@@ -122,6 +122,26 @@ def test_workers_give_the_same_results(tmp_path):
     pd.testing.assert_frame_equal(serial, parallel)
 
 
+def test_parallel_runs_start_the_longest_cells_first_and_return_outcomes_in_grid_order(tmp_path):
+    from offbench.pipeline import dispatch_order
+
+    cells = [
+        _cell("random"),
+        Cell("Faces-v0", "dqn", seed=0, algo_options={"frames": 100_000}),
+        _cell("all-robot"),
+        Cell("Faces-v0", "ppo", seed=0, algo_options={"frames": 300_000}),
+        Cell("Faces-v0", "dqn", seed=1, algo_options={"frames": 100_000}),
+        Cell("Faces-v0", "no-such-policy", seed=0),
+    ]
+    checked = check_cells(cells[:5])
+    # Training cells by expected time (frames), ties in grid order; then the rest in grid order.
+    assert dispatch_order(cells) == [3, 1, 4, 0, 2, 5]
+    assert dispatch_order(checked) == [3, 1, 4, 0, 2]
+    small = [_cell("random", seed=1), _cell("all-robot"), _cell("oracle")]
+    outcomes = run_grid(small, tmp_path, workers=2)
+    assert [o.cell for o in outcomes] == small
+
+
 def test_normalized_score_pairs_episodes(tmp_path):
     run_grid([_cell("all-robot"), _cell("oracle"), _cell("all-cloud")], tmp_path)
     episodes = add_normalized_score(load_episodes(tmp_path)[0])
