@@ -74,7 +74,9 @@ class SegmentLSTMModule(LSTMModule):
     LSTM and its backward cost about 2.3 times as much as on a row without a cut. This module runs
     the same single-layer LSTM one time step at a time over all rows at once (``torch.lstm_cell``)
     and restarts a row from its recorded hidden state wherever ``is_init`` is set, which is what
-    the pieces start from in ``LSTMModule``. The outputs agree with ``LSTMModule``'s to float
+    the pieces start from in ``LSTMModule``. Batches in which no row is cut (every env's episode
+    ended at the same step, as on Faces-v0 where all episodes have the same length) go to
+    ``LSTMModule``'s own fused path, which is faster there. The outputs agree with ``LSTMModule``'s to float
     rounding (tests/test_algorithms.py); ``("next", <state>)`` holds the true state after every
     step, where ``LSTMModule`` leaves zeros before the last. Step mode (collection, evaluation) is
     ``LSTMModule``'s own.
@@ -98,6 +100,9 @@ class SegmentLSTMModule(LSTMModule):
         if h_in is None or c_in is None:
             h_in = c_in = x.new_zeros(batch, steps, 1, lstm.hidden_size)
         restart = rows.get("is_init").reshape(batch, steps, 1)
+        if not bool(restart[:, 1:].any()):
+            # No row is cut: LSTMModule runs one fused LSTM over the whole rows, which is faster.
+            return super().forward(tensordict)
         weights = (lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
         h, c = h_in[:, 0, 0], c_in[:, 0, 0]
         hs, cs = [], []

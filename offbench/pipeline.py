@@ -7,7 +7,8 @@
 Resume is keyed on content. A finished cell is skipped only when its run.json says ``ok``, its
 episodes table reads back whole (schema, row count, run id, the checksum run.json recorded) and
 its *fingerprint* is unchanged: the cell's config, the algorithm's resolved config, the source
-(distribution, version and module digest) of the env and policy entries, the digests of the trace
+(distribution, version, and the digest of the defining module and of the modules of its package that
+it imports) of the env and policy entries, the digests of the trace
 banks of every split it uses, and the versions of the libraries that decide the numbers.
 Otherwise it is rerun and the outcome says why.
 

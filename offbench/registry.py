@@ -19,10 +19,13 @@ Trust rules, so that a plugin can never change a number without a word:
 
 from __future__ import annotations
 
+import ast
 import difflib
+import functools
 import hashlib
 import importlib.util
 import inspect
+import os
 import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -113,24 +116,106 @@ class EntrySource:
         return self.distribution == BUILTIN_DISTRIBUTION
 
     def code_digest(self) -> str | None:
-        """SHA-256 of the defining module's source file (None if it has no file), so that an
-        edited plugin is noticed even when its version did not change."""
-        try:
-            spec = importlib.util.find_spec(self.module)
-        except (ImportError, ValueError):
-            return None
-        origin = getattr(spec, "origin", None)
-        if not origin or origin in ("built-in", "frozen"):
-            return None
-        try:
-            with open(origin, "rb") as handle:
-                return hashlib.sha256(handle.read()).hexdigest()
-        except OSError:
-            return None
+        """SHA-256 of the source of the defining module and of every module of its own top-level
+        package that it imports, directly or through others (None if the module has no file), so
+        that an edited plugin, or an edited helper module of an entry, is noticed even when the
+        version did not change (see :func:`source_digest`)."""
+        return source_digest(self.module)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-dict form (run.json, resume fingerprints)."""
         return {"distribution": self.distribution, "version": self.version, "module": self.module}
+
+
+@functools.lru_cache(maxsize=None)
+def _source_file(module: str) -> str | None:
+    try:
+        spec = importlib.util.find_spec(module)
+    except (ImportError, ValueError):
+        return None
+    origin = getattr(spec, "origin", None)
+    if not origin or origin in ("built-in", "frozen") or not origin.endswith(".py"):
+        return None
+    return origin
+
+
+def _imported_modules(module: str, path: str, source: bytes) -> set[str]:
+    """Absolute names of the modules ``module``'s source imports (anywhere in the file), read
+    from its syntax tree without running it."""
+    try:
+        tree = ast.parse(source)
+    except SyntaxError:
+        return set()
+    package = module if path.endswith("__init__.py") else module.rpartition(".")[0]
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            try:
+                base = importlib.util.resolve_name("." * node.level + (node.module or ""), package) \
+                    if node.level else (node.module or "")
+            except (ImportError, ValueError):
+                continue
+            names.add(base)
+            # "from pkg import name" may name a submodule.
+            names.update(f"{base}.{alias.name}" for alias in node.names if alias.name != "*")
+    return {name for name in names if name}
+
+
+_FILES: dict[str, tuple[tuple[int, int], bytes, frozenset[str]]] = {}
+
+
+def _read_source(module: str, path: str) -> tuple[bytes, frozenset[str]] | None:
+    """A source file's bytes and the modules it imports, re-read when its size or mtime changes."""
+    try:
+        stat = os.stat(path)
+        key = (stat.st_mtime_ns, stat.st_size)
+        cached = _FILES.get(path)
+        if cached is not None and cached[0] == key:
+            return cached[1], cached[2]
+        with open(path, "rb") as handle:
+            source = handle.read()
+    except OSError:
+        return None
+    imports = frozenset(_imported_modules(module, path, source))
+    _FILES[path] = (key, source, imports)
+    return source, imports
+
+
+def source_digest(module: str) -> str | None:
+    """SHA-256 over the source files of ``module`` and of the modules of its top-level package
+    that it imports, transitively (each file's module name and bytes, in name order).
+
+    Imports are read statically (``import``/``from ... import`` anywhere in a file, function
+    bodies included), so the digest covers a learner's shared helpers and networks as well as
+    its own file. Modules outside the top-level package (torch, TorchRL, ...) are covered by the
+    library versions of the fingerprint instead. None if ``module`` has no source file.
+    """
+    top = module.split(".")[0]
+    root = _source_file(module)
+    if root is None:
+        return None
+    seen: dict[str, bytes] = {}
+    pending = [module]
+    while pending:
+        name = pending.pop()
+        if name in seen:
+            continue
+        path = _source_file(name)
+        read = _read_source(name, path) if path is not None else None
+        if read is None:
+            continue
+        source, imports = read
+        seen[name] = source
+        for imported in imports:
+            if (imported == top or imported.startswith(top + ".")) and imported not in seen:
+                pending.append(imported)
+    digest = hashlib.sha256()
+    for name in sorted(seen):
+        digest.update(f"{name}|{len(seen[name])}|".encode())
+        digest.update(seen[name])
+    return digest.hexdigest()
 
 
 @dataclass(frozen=True)

@@ -360,7 +360,7 @@ def test_the_training_collector_policy_zeroes_the_state_of_fresh_episodes():
     assert not torch.allclose(ignored["logits"][0], fast["logits"][0])
 
 
-@pytest.mark.parametrize("mode", ["recurrent", "step"])
+@pytest.mark.parametrize("mode", ["recurrent", "recurrent-uncut", "step"])
 def test_the_segment_lstm_computes_what_torchrls_lstm_module_computes(mode):
     """SegmentLSTMModule against LSTMModule on the same nn.LSTM: rows cut at random steps by
     is_init, recorded (non-zero) hidden states, outputs and gradients."""
@@ -376,8 +376,9 @@ def test_the_segment_lstm_computes_what_torchrls_lstm_module_computes(mode):
     rows, steps = 9, 12
     is_init = torch.zeros(rows, steps, 1, dtype=torch.bool)
     is_init[:, 0] = True
-    for row in range(rows):
-        is_init[row, torch.randint(1, steps, (row % 3,))] = True  # 0, 1 or 2 cuts per row
+    if mode != "recurrent-uncut":
+        for row in range(rows):
+            is_init[row, torch.randint(1, steps, (row % 3,))] = True  # 0, 1 or 2 cuts per row
     data = TensorDict({"o": torch.randn(rows, steps, 5), "h": torch.randn(rows, steps, 1, 7),
                        "c": torch.randn(rows, steps, 1, 7), "is_init": is_init}, [rows, steps])
     if mode == "step":
@@ -385,14 +386,14 @@ def test_the_segment_lstm_computes_what_torchrls_lstm_module_computes(mode):
     outputs, grads = [], []
     for module in (segment, reference):
         module.zero_grad()
-        with set_recurrent_mode(mode == "recurrent"):
+        with set_recurrent_mode(mode != "step"):
             out = module(data.clone())
         out["e"].pow(2).sum().backward()
         outputs.append(out)
         grads.append([p.grad.clone() for p in segment.lstm.parameters()])
     assert torch.allclose(outputs[0]["e"], outputs[1]["e"], atol=1e-6)
     # The state after the last step is what both give (LSTMModule leaves zeros before it).
-    last = (slice(None), -1) if mode == "recurrent" else (slice(None),)
+    last = (slice(None), -1) if mode != "step" else (slice(None),)
     for key in (("next", "h"), ("next", "c")):
         assert torch.allclose(outputs[0][key][last], outputs[1][key][last], atol=1e-6)
     for a, b in zip(*grads):

@@ -131,3 +131,37 @@ def test_in_process_registration():
             offbench.register_algorithm(AlgoEntry(id="all-robot", description="", build=lambda ctx: None))
     finally:
         env_registry.unregister("Tiny-v0")
+
+
+def test_the_code_digest_covers_the_modules_an_entry_imports_from_its_own_package(tmp_path, monkeypatch):
+    """An edit to a helper module of an entry (imported at the top, or inside a function) makes
+    its results stale; an edit to a module it does not import does not."""
+    from offbench.registry import source_digest
+
+    package = tmp_path / "digestpkg"
+    package.mkdir()
+    files = {
+        "__init__.py": "",
+        "entry.py": "import os\nfrom .helper import VALUE\n\ndef build():\n    from digestpkg import lazy\n    return lazy.X\n",
+        "helper.py": "VALUE = 1\n",
+        "lazy.py": "X = 2\n",
+        "unrelated.py": "Y = 3\n",
+    }
+    for name, text in files.items():
+        (package / name).write_text(text)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    before = source_digest("digestpkg.entry")
+    assert before is not None and source_digest("digestpkg.entry") == before
+    for name, edit in (("unrelated.py", "Y = 4\n"), ("helper.py", "VALUE = 10\n"), ("lazy.py", "X = 20\n"),
+                       ("entry.py", files["entry.py"] + "# edited\n")):
+        previous = source_digest("digestpkg.entry")
+        (package / name).write_text(edit)
+        changed = source_digest("digestpkg.entry") != previous
+        assert changed == (name != "unrelated.py"), name
+    assert source_digest("no_such_module_here") is None
+    # A built-in learner's digest covers its shared networks and helpers.
+    from offbench.registry import _imported_modules, _source_file
+
+    path = _source_file("offbench.algorithms.a2c_lstm")
+    imports = _imported_modules("offbench.algorithms.a2c_lstm", path, open(path, "rb").read())
+    assert {"offbench.algorithms.models", "offbench.algorithms.common", "offbench.registry"} <= imports
