@@ -139,27 +139,34 @@ def _source_file(module: str) -> str | None:
     return origin
 
 
+#: An import statement: ``import a.b`` or ``from .x import (y, z)``, possibly indented (inside a
+#: function) and spread over parenthesised lines.
+_IMPORT_STATEMENT = re.compile(rb"^[ \t]*(?:from[ \t]+[\w.]+[ \t]+import[ \t]+(?:\([^)]*\)|[^\n]*)|import[ \t]+[^\n]*)", re.M)
+
+
 def _imported_modules(module: str, path: str, source: bytes) -> set[str]:
     """Absolute names of the modules ``module``'s source imports (anywhere in the file), read
-    from its syntax tree without running it."""
-    try:
-        tree = ast.parse(source)
-    except SyntaxError:
-        return set()
+    without running it: each import statement is parsed on its own (parsing whole files made
+    fingerprinting a grid's entries take half a second)."""
     package = module if path.endswith("__init__.py") else module.rpartition(".")[0]
     names: set[str] = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            try:
-                base = importlib.util.resolve_name("." * node.level + (node.module or ""), package) \
-                    if node.level else (node.module or "")
-            except (ImportError, ValueError):
-                continue
-            names.add(base)
-            # "from pkg import name" may name a submodule.
-            names.update(f"{base}.{alias.name}" for alias in node.names if alias.name != "*")
+    for match in _IMPORT_STATEMENT.finditer(source):
+        try:
+            tree = ast.parse(match.group(0).strip())
+        except (SyntaxError, ValueError):  # e.g. a line of a docstring that reads like an import
+            continue
+        for node in tree.body:
+            if isinstance(node, ast.Import):
+                names.update(alias.name for alias in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                try:
+                    base = importlib.util.resolve_name("." * node.level + (node.module or ""), package) \
+                        if node.level else (node.module or "")
+                except (ImportError, ValueError):
+                    continue
+                names.add(base)
+                # "from pkg import name" may name a submodule.
+                names.update(f"{base}.{alias.name}" for alias in node.names if alias.name != "*")
     return {name for name in names if name}
 
 
