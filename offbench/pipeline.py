@@ -59,6 +59,7 @@ __all__ = [
     "GridTooLargeError",
     "run_cell",
     "run_grid",
+    "dispatch_order",
     "check_cells",
     "validate_cells",
     "resolve_algo_config",
