@@ -78,13 +78,15 @@ class SegmentLSTMModule(LSTMModule):
     ended at the same step, as on Faces-v0 where all episodes have the same length) go to
     ``LSTMModule``'s own fused path, which is faster there. The outputs agree with ``LSTMModule``'s to float
     rounding (tests/test_algorithms.py); ``("next", <state>)`` holds the true state after every
-    step, where ``LSTMModule`` leaves zeros before the last. Step mode (collection, evaluation) is
-    ``LSTMModule``'s own.
+    step, where ``LSTMModule`` leaves zeros before the last (nothing reads the states of a
+    recurrent-mode pass). Step mode (collection, evaluation) is ``LSTMModule``'s own.
+    ``LSTMModule(recurrent_backend="scan")`` restarts at ``is_init`` the same way, but in eager
+    mode on this CPU it took 0.55 s for 16 rows x 30 steps, against 0.004 s here.
     """
 
     def forward(self, tensordict):
         lstm = self.lstm
-        if not self.recurrent_mode or lstm.num_layers != 1 or lstm.bidirectional or lstm.proj_size:
+        if not self.recurrent_mode or lstm.num_layers != 1 or lstm.bidirectional or lstm.proj_size or not lstm.bias:
             return super().forward(tensordict)
         shape = tensordict.shape
         if tensordict.ndim == 0:
@@ -239,16 +241,18 @@ class RecurrentCollectorPolicy(TensorDictModuleBase):
     head modules (shared, not copied: weight updates reach it at once), zeroes the hidden states of
     envs at ``is_init`` as ``LSTMModule`` does, samples the same ``MaskedCategorical`` and writes the
     same keys, so a batch it collects is what the reference modules collect from the same seed
-    (tests/test_models.py checks that key by key).
+    (tests/test_algorithms.py checks that key by key).
 
-    It only samples (the collector's ``ExplorationType.RANDOM``); under any other exploration type
-    it runs the reference modules.
+    It only samples (the collector's ``ExplorationType.RANDOM``) one step of a batch of envs;
+    under any other exploration type, in recurrent mode or on any other batch shape it runs the
+    reference modules.
     """
 
     def __init__(self, model: RecurrentActorCritic) -> None:
         super().__init__()
         self.reference = model.collector_policy()
-        self.actor_lstm = next(m for m in model.actor.modules() if isinstance(m, LSTMModule)).lstm
+        self.actor_trunk = next(m for m in model.actor.modules() if isinstance(m, LSTMModule))
+        self.actor_lstm = self.actor_trunk.lstm
         self.actor_head = next(
             m for m in model.actor.modules() if isinstance(m, TensorDictModule) and m.out_keys == ["logits"]
         ).module
@@ -275,7 +279,8 @@ class RecurrentCollectorPolicy(TensorDictModuleBase):
         return y.squeeze(1), h.transpose(0, 1), c.transpose(0, 1)
 
     def forward(self, tensordict):
-        if exploration_type() is not ExplorationType.RANDOM or tensordict.ndim != 1:
+        one_step = tensordict.ndim == 1 and not self.actor_trunk.recurrent_mode
+        if exploration_type() is not ExplorationType.RANDOM or not one_step:
             return self.reference(tensordict)
         x = tensordict.get("observation").unsqueeze(1)
         fresh = tensordict.get("is_init").reshape(-1, 1, 1)

@@ -29,8 +29,13 @@ import sys
 import tempfile
 import time
 
-#: Learner training functions, by id: the frame whose samples make up "the training loop".
-TRAIN_FUNCTIONS = {"a2c-lstm": "train_a2c", "ppo": "train_ppo", "ppo-lstm": "train_ppo", "dqn": "train_dqn"}
+def train_function(algo: str) -> str:
+    """The name of ``algo``'s training function (its registry entry's ``train``): the frame whose
+    samples make up "the training loop"; the whole cell for an entry that does not train."""
+    from offbench.registry import algo_registry
+
+    train = getattr(algo_registry.get(algo), "train", None)
+    return getattr(train, "__name__", None) or "_run_cell"
 
 
 def load_average() -> str:
@@ -133,7 +138,7 @@ def main() -> None:
         subprocess.run([spy, "record", "--rate", str(args.rate), "--format", "raw", "--output", raw, "--", *child],
                        check=True, stdout=subprocess.DEVNULL)
         print(f"load average after: {load_average()}")
-        within = TRAIN_FUNCTIONS.get(args.algo, "_run_cell")
+        within = train_function(args.algo)
         print(summarize(raw, within, args.top))
 
 

@@ -216,7 +216,7 @@ def _plan(
         if not all(isinstance(c, Cell) for c in cells):
             raise GridError("run() takes a grid file, a Grid or a list of Cells")
         out = Path(overrides.pop("out", None) or "results")
-        workers = parse_workers(overrides.pop("workers", None) or 1)
+        workers = parse_workers(overrides.pop("workers", 1))
         if overrides:
             raise GridError(f"with a list of cells, run() takes no {', '.join(sorted(overrides))}")
         _check_out_dir(out)

@@ -88,10 +88,13 @@ def _grid_arguments(args: argparse.Namespace) -> dict[str, Any]:
             raise BadInput("--out is empty")
         kwargs["out"] = args.out
     if args.workers is not None:
-        value = args.workers.strip().lower()
-        if value != "auto" and not (value.isdigit() and int(value) >= 1):
-            raise BadInput(f"--workers must be >= 1 or auto, got {args.workers!r}")
-        kwargs["workers"] = value if value == "auto" else int(value)
+        from .grid import GridError, parse_workers
+
+        try:
+            parse_workers(args.workers, "--workers")
+        except GridError as exc:
+            raise BadInput(str(exc)) from None
+        kwargs["workers"] = args.workers
     for name in ("num_traces", "trials", "frames"):
         value = getattr(args, name)
         if value is not None:
@@ -431,7 +434,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--seeds", help="comma-separated seeds (default: 0,1,2)")
     run.add_argument("--out", help="results directory (default: results)")
     run.add_argument("--workers", help="local worker processes, or the CPUs of a local Ray; auto: every CPU this "
-                     "process may use (default: auto for the default benchmark, else 1 or the grid file's)")
+                     "process may use, divided by OFFBENCH_NUM_THREADS (default: auto for the default benchmark, else 1 or the grid file's)")
     run.add_argument("--executor", choices=["local", "ray"], default="local",
                      help="run cells locally (default) or as Ray tasks (needs the ray extra)")
     run.add_argument("--address", help="with --executor ray: an existing cluster, e.g. auto (default: start a local Ray)")

@@ -41,6 +41,7 @@ from .evaluation import EvalProtocol
 from .options import Option, OptionError
 from .pipeline import Cell
 from .registry import REFERENCE_IDS, algo_registry, env_registry
+from .threads import cell_thread_count
 
 __all__ = [
     "Grid",
@@ -64,12 +65,27 @@ QUICK_TRAIN = {"frames": 250_000}
 
 
 def available_cpus() -> int:
-    """The CPUs this process may run on (its affinity mask where the OS has one): what
-    ``workers = "auto"`` means."""
+    """The worker processes ``workers = "auto"`` means: the CPUs this process may run on (its
+    affinity mask where the OS has one, capped by a cgroup CPU quota) divided by the threads each
+    cell runs on (``OFFBENCH_NUM_THREADS``), at least 1."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cpus = len(os.sched_getaffinity(0))
     except AttributeError:  # no affinity masks (macOS, Windows)
-        return max(1, os.cpu_count() or 1)
+        cpus = os.cpu_count() or 1
+    quota = _cgroup_cpu_quota()
+    if quota is not None:
+        cpus = min(cpus, max(1, int(quota)))
+    return max(1, cpus // cell_thread_count())
+
+
+def _cgroup_cpu_quota(path: str = "/sys/fs/cgroup/cpu.max") -> float | None:
+    """CPUs allowed by a cgroup v2 quota (``cpu.max``: "<quota> <period>", or "max" for none)."""
+    try:
+        with open(path) as handle:
+            quota, period = handle.read().split()[:2]
+        return None if quota == "max" else int(quota) / int(period)
+    except (OSError, ValueError):
+        return None
 
 
 def parse_workers(value: Any, what: str = "workers") -> int:

@@ -264,13 +264,13 @@ def dispatch_order(items: list[Cell | CheckedCell]) -> list[int]:
             entry = algo_registry.get(cell.algo)
         except Exception:  # an unknown or broken id fails in its cell, with its reason
             return 0.0
-        if isinstance(item, CheckedCell):
-            config = dict(item.fingerprint.get("algo_config") or {})
-        else:
-            config = {**entry.defaults, **dict(cell.algo_options)}
         try:
+            if isinstance(item, CheckedCell):
+                config = dict(item.fingerprint.get("algo_config") or {})
+            else:
+                config = resolve_algo_config(entry, cell.algo_options, cell.env_id)
             return _estimate_seconds(entry, config)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError):  # a bad option fails in its cell (OptionError is one)
             return 0.0
 
     return sorted(range(len(items)), key=lambda i: -expected(i))

@@ -27,6 +27,7 @@ import importlib.util
 import inspect
 import os
 import re
+import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib.metadata import EntryPoint, entry_points
@@ -127,14 +128,49 @@ class EntrySource:
         return {"distribution": self.distribution, "version": self.version, "module": self.module}
 
 
-@functools.lru_cache(maxsize=None)
-def _source_file(module: str) -> str | None:
+def _spec_without_importing(name: str) -> Any:
+    """``importlib.util.find_spec(name)`` where that runs no code (a top-level name, or one whose
+    parent package is already imported), else None."""
+    parent = name.rpartition(".")[0]
+    if parent and parent not in sys.modules:
+        return None
     try:
-        spec = importlib.util.find_spec(module)
+        return importlib.util.find_spec(name)
     except (ImportError, ValueError):
         return None
-    origin = getattr(spec, "origin", None)
-    if not origin or origin in ("built-in", "frozen") or not origin.endswith(".py"):
+
+
+def _package_folders(package: str) -> list[str]:
+    """The folders a package's submodules live in, found without importing anything."""
+    loaded = sys.modules.get(package)
+    if loaded is not None:
+        return [str(folder) for folder in getattr(loaded, "__path__", None) or ()]
+    parent, _, name = package.rpartition(".")
+    if not parent or parent in sys.modules:
+        spec = _spec_without_importing(package)
+        return list(getattr(spec, "submodule_search_locations", None) or ())
+    return [folder for base in _package_folders(parent) for folder in [os.path.join(base, name)]
+            if os.path.isfile(os.path.join(folder, "__init__.py"))]
+
+
+def _source_file(module: str) -> str | None:
+    """The ``.py`` file of ``module``, found without running any code (so that reading
+    ``from pkg.helper import VALUE`` never imports ``pkg.helper``): a loaded module's own file,
+    else its import spec where finding that imports nothing, else a file in its package's
+    folders."""
+    loaded = sys.modules.get(module)
+    parent, _, name = module.rpartition(".")
+    if loaded is not None:
+        origin = getattr(getattr(loaded, "__spec__", None), "origin", None) or getattr(loaded, "__file__", None)
+    elif not parent or parent in sys.modules:
+        origin = getattr(_spec_without_importing(module), "origin", None)
+    elif name.isidentifier():
+        candidates = (os.path.join(folder, *parts) for folder in _package_folders(parent)
+                      for parts in ((name + ".py",), (name, "__init__.py")))
+        origin = next((path for path in candidates if os.path.isfile(path)), None)
+    else:
+        origin = None
+    if not isinstance(origin, str) or not origin.endswith(".py"):
         return None
     return origin
 
@@ -142,51 +178,71 @@ def _source_file(module: str) -> str | None:
 #: An import statement: ``import a.b`` or ``from .x import (y, z)``, possibly indented (inside a
 #: function) and spread over parenthesised lines.
 _IMPORT_STATEMENT = re.compile(rb"^[ \t]*(?:from[ \t]+[\w.]+[ \t]+import[ \t]+(?:\([^)]*\)|[^\n]*)|import[ \t]+[^\n]*)", re.M)
+#: Import forms the statement pattern does not capture whole: a backslash continuation, or an
+#: import after ``:`` or ``;`` on one line (``if x: import y``). Files with one are parsed whole.
+_UNUSUAL_IMPORT = re.compile(rb"^[ \t]*(?:from|import)[ \t][^\n]*\\\r?$|[:;][ \t]*(?:from[ \t]+[\w.]+[ \t]+)?import[ \t]", re.M)
+
+
+def _import_nodes(source: bytes) -> list[ast.stmt]:
+    """The import statements of a file, read without running it.
+
+    Each statement the pattern finds is parsed on its own (parsing whole files made
+    fingerprinting a grid's entries take half a second); a file with an import form the pattern
+    does not capture whole, or a statement that does not parse alone, is parsed whole instead
+    (a line of a docstring that reads like an import also sends its file there).
+    """
+    nodes: list[ast.stmt] = []
+    whole = _UNUSUAL_IMPORT.search(source) is not None
+    if not whole:
+        for match in _IMPORT_STATEMENT.finditer(source):
+            try:
+                nodes.extend(ast.parse(match.group(0).strip()).body)
+            except (SyntaxError, ValueError):
+                whole = True
+                break
+    if whole:
+        try:
+            tree = ast.parse(source)
+        except (SyntaxError, ValueError):  # a file Python cannot compile: its bytes still count
+            return nodes
+        nodes = [node for node in ast.walk(tree) if isinstance(node, (ast.Import, ast.ImportFrom))]
+    return nodes
 
 
 def _imported_modules(module: str, path: str, source: bytes) -> set[str]:
-    """Absolute names of the modules ``module``'s source imports (anywhere in the file), read
-    without running it: each import statement is parsed on its own (parsing whole files made
-    fingerprinting a grid's entries take half a second)."""
+    """Absolute names of the modules ``module``'s source imports (anywhere in the file)."""
     package = module if path.endswith("__init__.py") else module.rpartition(".")[0]
     names: set[str] = set()
-    for match in _IMPORT_STATEMENT.finditer(source):
-        try:
-            tree = ast.parse(match.group(0).strip())
-        except (SyntaxError, ValueError):  # e.g. a line of a docstring that reads like an import
-            continue
-        for node in tree.body:
-            if isinstance(node, ast.Import):
-                names.update(alias.name for alias in node.names)
-            elif isinstance(node, ast.ImportFrom):
-                try:
-                    base = importlib.util.resolve_name("." * node.level + (node.module or ""), package) \
-                        if node.level else (node.module or "")
-                except (ImportError, ValueError):
-                    continue
-                names.add(base)
-                # "from pkg import name" may name a submodule.
-                names.update(f"{base}.{alias.name}" for alias in node.names if alias.name != "*")
+    for node in _import_nodes(source):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            try:
+                base = importlib.util.resolve_name("." * node.level + (node.module or ""), package) \
+                    if node.level else (node.module or "")
+            except (ImportError, ValueError):
+                continue
+            names.add(base)
+            # "from pkg import name" may name a submodule (resolved by path, never imported).
+            names.update(f"{base}.{alias.name}" for alias in node.names if alias.name != "*")
     return {name for name in names if name}
 
 
-_FILES: dict[str, tuple[tuple[int, int], bytes, frozenset[str]]] = {}
+_IMPORTS: dict[tuple[str, str, bytes], frozenset[str]] = {}
 
 
 def _read_source(module: str, path: str) -> tuple[bytes, frozenset[str]] | None:
-    """A source file's bytes and the modules it imports, re-read when its size or mtime changes."""
+    """A source file's bytes (read every time: an edit is never missed, whatever the file
+    system's timestamps) and the modules it imports (parsed once per content)."""
     try:
-        stat = os.stat(path)
-        key = (stat.st_mtime_ns, stat.st_size)
-        cached = _FILES.get(path)
-        if cached is not None and cached[0] == key:
-            return cached[1], cached[2]
         with open(path, "rb") as handle:
             source = handle.read()
     except OSError:
         return None
-    imports = frozenset(_imported_modules(module, path, source))
-    _FILES[path] = (key, source, imports)
+    key = (module, path, hashlib.blake2b(source, digest_size=16).digest())
+    imports = _IMPORTS.get(key)
+    if imports is None:
+        imports = _IMPORTS[key] = frozenset(_imported_modules(module, path, source))
     return source, imports
 
 

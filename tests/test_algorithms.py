@@ -360,10 +360,11 @@ def test_the_training_collector_policy_zeroes_the_state_of_fresh_episodes():
     assert not torch.allclose(ignored["logits"][0], fast["logits"][0])
 
 
-@pytest.mark.parametrize("mode", ["recurrent", "recurrent-uncut", "step"])
+@pytest.mark.parametrize("mode", ["recurrent", "recurrent-uncut", "step", "rows-3d", "one-row", "no-state", "no-bias"])
 def test_the_segment_lstm_computes_what_torchrls_lstm_module_computes(mode):
     """SegmentLSTMModule against LSTMModule on the same nn.LSTM: rows cut at random steps by
-    is_init, recorded (non-zero) hidden states, outputs and gradients."""
+    is_init, recorded (non-zero) hidden states, outputs and gradients; batches of other shapes,
+    without recorded states, or an LSTM it does not step itself (no bias) as well."""
     from tensordict import TensorDict
     from torchrl.modules import LSTMModule, set_recurrent_mode
 
@@ -371,18 +372,24 @@ def test_the_segment_lstm_computes_what_torchrls_lstm_module_computes(mode):
 
     torch.manual_seed(0)
     keys = dict(in_keys=["o", "h", "c"], out_keys=["e", ("next", "h"), ("next", "c")])
-    segment = SegmentLSTMModule(input_size=5, hidden_size=7, **keys)
+    segment = SegmentLSTMModule(input_size=5, hidden_size=7, bias=mode != "no-bias", **keys)
     reference = LSTMModule(lstm=segment.lstm, **keys)
     rows, steps = 9, 12
     is_init = torch.zeros(rows, steps, 1, dtype=torch.bool)
     is_init[:, 0] = True
     if mode != "recurrent-uncut":
         for row in range(rows):
-            is_init[row, torch.randint(1, steps, (row % 3,))] = True  # 0, 1 or 2 cuts per row
+            is_init[row, torch.randint(1, steps, (row % 3 or 1,))] = True  # 1 or 2 cuts per row
     data = TensorDict({"o": torch.randn(rows, steps, 5), "h": torch.randn(rows, steps, 1, 7),
                        "c": torch.randn(rows, steps, 1, 7), "is_init": is_init}, [rows, steps])
     if mode == "step":
         data = data[:, 3]
+    elif mode == "rows-3d":
+        data = data[:8].reshape(2, 4, steps)
+    elif mode == "one-row":
+        data = data[1]
+    elif mode == "no-state":
+        data = data.exclude("h", "c")
     outputs, grads = [], []
     for module in (segment, reference):
         module.zero_grad()
@@ -391,9 +398,10 @@ def test_the_segment_lstm_computes_what_torchrls_lstm_module_computes(mode):
         out["e"].pow(2).sum().backward()
         outputs.append(out)
         grads.append([p.grad.clone() for p in segment.lstm.parameters()])
+    assert outputs[0]["e"].shape == outputs[1]["e"].shape == (*data.shape, 7)
     assert torch.allclose(outputs[0]["e"], outputs[1]["e"], atol=1e-6)
     # The state after the last step is what both give (LSTMModule leaves zeros before it).
-    last = (slice(None), -1) if mode != "step" else (slice(None),)
+    last = (slice(None),) * (data.ndim - 1) + (-1,) if mode != "step" else (...,)
     for key in (("next", "h"), ("next", "c")):
         assert torch.allclose(outputs[0][key][last], outputs[1][key][last], atol=1e-6)
     for a, b in zip(*grads):

@@ -97,11 +97,41 @@ def test_workers_auto_is_every_cpu_of_the_process_and_bad_counts_are_refused(tmp
     assert api.make_grid(envs=["Faces-v0"], algos=["all-robot"]).workers == 1
     assert api.make_grid(envs=["Faces-v0"], algos=["all-robot"], workers="auto").workers == available_cpus()
     done = _offbench("run", "--env", "Faces-v0", "--algo", "all-robot", "--workers", "two", "--out", str(tmp_path / "o"))
-    assert done.returncode == 2 and done.stderr.strip() == "offbench: error: --workers must be >= 1 or auto, got 'two'"
+    assert done.returncode == 2 and done.stderr.strip() == "offbench: error: --workers must be an integer >= 1 or auto, got 'two'"
+    # A list of cells takes the same counts: 0 is refused, not run as one worker.
+    from offbench.pipeline import Cell
+
+    cells = [Cell("Faces-v0", "all-robot")]
+    with pytest.raises(GridError, match="workers must be an integer >= 1 or auto, got 0"):
+        api.run(cells, workers=0, out=tmp_path / "cells")
     protocol = ["--num-traces", "2", "--budget-fracs", "1.0", "--trials", "1", "--quiet"]
     assert main(["run", "--env", "Faces-v0", "--algo", "all-cloud", "--workers", "auto", "--out", str(tmp_path / "r"),
                  *protocol]) == 0
     assert set(load_episodes(tmp_path / "r")[0].algo) == {"all-cloud", "all-robot", "oracle"}
+
+
+def test_workers_auto_leaves_each_cell_its_threads(monkeypatch, tmp_path):
+    """auto divides the usable CPUs by the threads each cell runs on, and honours a cgroup quota."""
+    import os
+
+    from offbench import grid as grid_module
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(8)), raising=False)
+    monkeypatch.setattr(grid_module, "_cgroup_cpu_quota", lambda: None)
+    monkeypatch.delenv("OFFBENCH_NUM_THREADS", raising=False)
+    assert grid_module.available_cpus() == 8
+    monkeypatch.setenv("OFFBENCH_NUM_THREADS", "3")
+    assert grid_module.available_cpus() == 2
+    monkeypatch.setenv("OFFBENCH_NUM_THREADS", "16")
+    assert grid_module.available_cpus() == 1
+    monkeypatch.delenv("OFFBENCH_NUM_THREADS")
+    monkeypatch.setattr(grid_module, "_cgroup_cpu_quota", lambda: 2.5)
+    assert grid_module.available_cpus() == 2
+    monkeypatch.undo()
+    quota = tmp_path / "cpu.max"
+    for text, cpus in (("250000 100000\n", 2.5), ("max 100000\n", None), ("garbage", None)):
+        quota.write_text(text)
+        assert grid_module._cgroup_cpu_quota(str(quota)) == cpus
 
 
 def test_list_prints_registries():

@@ -60,7 +60,7 @@ CASES = [
     ("unknown-env", ["run", "--env", "Face-v0", "--algo", "all-robot"], "did you mean Faces-v0"),
     ("unknown-algo", ["run", "--env", "Faces-v0", "--algo", "orcale"], "did you mean oracle"),
     ("frac-range", ["run", "--env", "Faces-v0", "--algo", "all-robot", "--budget-fracs", "0.5,1.5"], "budget fraction 1.5 is outside (0, 1]"),
-    ("workers-zero", ["run", "--env", "Faces-v0", "--algo", "all-robot", "--workers", "0"], "--workers must be >= 1"),
+    ("workers-zero", ["run", "--env", "Faces-v0", "--algo", "all-robot", "--workers", "0"], "--workers must be an integer >= 1 or auto, got 0"),
     ("frames-zero", ["run", "--env", "Faces-v0", "--algo", "ppo", "--frames", "0"], "--frames must be >= 1"),
     ("too-many-traces", ["run", "--env", "Faces-v0", "--algo", "all-robot", "--num-traces", "500"], "asks for 500"),
     ("unknown-flag", ["run", "--frobnicate"], "unrecognized arguments"),

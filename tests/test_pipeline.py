@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from offbench.evaluation import EPISODE_COLUMNS, EvalProtocol
-from offbench.pipeline import Cell, check_cells, run_cell, run_grid, validate_cells
+from offbench.pipeline import Cell, CheckedCell, check_cells, run_cell, run_grid, validate_cells
 from offbench.registry import AlgoEntry, algo_registry
 from offbench.results import load_episodes
 from offbench.scores import add_normalized_score, summary_table
@@ -140,6 +140,35 @@ def test_parallel_runs_start_the_longest_cells_first_and_return_outcomes_in_grid
     small = [_cell("random", seed=1), _cell("all-robot"), _cell("oracle")]
     outcomes = run_grid(small, tmp_path, workers=2)
     assert [o.cell for o in outcomes] == small
+
+
+def test_the_local_pool_submits_cells_in_dispatch_order(tmp_path, monkeypatch):
+    """run_grid hands cells to its workers longest first (an in-process pool records the order)."""
+    from concurrent.futures import Future
+
+    import offbench.pipeline as pipeline
+
+    submitted = []
+
+    class RecordingPool:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def submit(self, fn, *args, **kwargs):
+            submitted.append(args[0].cell if isinstance(args[0], CheckedCell) else args[0])
+            future = Future()
+            future.set_result(fn(*args, **kwargs))
+            return future
+
+        def shutdown(self, *args, **kwargs):
+            pass
+
+    monkeypatch.setattr(pipeline, "ProcessPoolExecutor", RecordingPool)
+    cells = [_cell("all-robot"), Cell("Faces-v0", "ppo", seed=0, algo_options={"frames": 1024, "num_envs": 8,
+                                                                             "rollout": 16}), _cell("oracle")]
+    outcomes = run_grid(cells, tmp_path, workers=2)
+    assert submitted == [cells[1], cells[0], cells[2]]
+    assert [o.cell for o in outcomes] == cells and all(o.status == "ok" for o in outcomes)
 
 
 def test_normalized_score_pairs_episodes(tmp_path):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 
 import offbench
@@ -120,6 +122,33 @@ def test_privileged_in_process_registration_is_refused():
         offbench.register_algorithm(AlgoEntry(id="cheat", description="", build=lambda ctx: None, privileged=True))
 
 
+@pytest.mark.parametrize(
+    "statement",
+    [
+        "import os, \\\n    formpkg.helper",          # a backslash continuation
+        "from formpkg import (  # the helper)\n    helper,\n)",  # a ")" inside a comment
+        "if True: import formpkg.helper",              # an import after ":" on one line
+        "x = 1; from formpkg.helper import VALUE",     # an import after ";"
+        "def build():\n    from .helper import VALUE\n    return VALUE",  # inside a function
+    ],
+)
+def test_the_code_digest_finds_every_import_form_without_running_the_module(statement, tmp_path, monkeypatch):
+    """Each form of import statement puts the helper in the digest, and reading them imports
+    nothing (the helper would raise if it ran)."""
+    from offbench.registry import source_digest
+
+    package = tmp_path / "formpkg"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "entry.py").write_text(statement + "\n")
+    (package / "helper.py").write_text("raise RuntimeError('the helper ran')\nVALUE = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    before = source_digest("formpkg.entry")
+    (package / "helper.py").write_text("raise RuntimeError('the helper ran')\nVALUE = 2\n")
+    assert source_digest("formpkg.entry") != before
+    assert not [name for name in sys.modules if name.split(".")[0] == "formpkg"]
+
+
 def test_in_process_registration():
     entry = EnvEntry(id="Tiny-v0", description="tiny", make=lambda **kwargs: kwargs)
     offbench.register_env(entry)
@@ -159,6 +188,8 @@ def test_the_code_digest_covers_the_modules_an_entry_imports_from_its_own_packag
         changed = source_digest("digestpkg.entry") != previous
         assert changed == (name != "unrelated.py"), name
     assert source_digest("no_such_module_here") is None
+    # Reading the imports runs none of the package's code.
+    assert not [name for name in sys.modules if name.split(".")[0] == "digestpkg"]
     # A built-in learner's digest covers its shared networks and helpers.
     from offbench.registry import _imported_modules, _source_file
 
