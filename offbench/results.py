@@ -91,6 +91,10 @@ class Results:
             run.json beside it, an unreadable run.json, an unreadable or truncated table, a table
             whose row count or run_id disagrees with its run.json, a run not finished, a run id
             seen twice.
+        variants: ``run_id -> label`` of runs whose ``algo`` in ``episodes`` was renamed because
+            the directory holds the same policy on the same env and protocol under more than one
+            configuration (``"ppo [epochs=2, frames=1500000]"``): pooled, they would be scored as
+            one policy (see :func:`load_results`).
     """
 
     root: Path
@@ -99,6 +103,7 @@ class Results:
     run_dirs: dict[str, Path] = field(default_factory=dict)
     failed: list[dict[str, Any]] = field(default_factory=list)
     ignored: list[tuple[Path, str]] = field(default_factory=list)
+    variants: dict[str, str] = field(default_factory=dict)
 
     def left_out(self) -> list[str]:
         """One line per failed run and per ignored item: what a summary must say it left out."""
@@ -212,7 +217,51 @@ def load_results(results_dir: str | Path) -> Results:
             f"no finished runs under {root} ({len(results.failed)} failed, {len(results.ignored)} ignored{why})"
         )
     results.episodes = pd.concat(frames, ignore_index=True)
+    _label_variants(results)
     return results
+
+
+#: Columns that make one policy's runs comparable: the block (env, its options, the protocol) and the policy.
+_POLICY_KEYS = ("env_id", "env_config", "protocol", "algo")
+
+
+def _label_variants(results: Results) -> None:
+    """Give each configuration of a policy its own name where a directory holds several.
+
+    A results directory can hold the same policy on the same env twice: runs of an earlier
+    configuration (another training budget, a changed default, an ``--algo-opt`` sweep written to
+    the same ``--out``) beside the current ones. Pooled under one name they would be averaged as
+    seeds of one policy. Instead every run of such a policy is renamed ``"<algo> [key=value, ...]"``
+    with the hyperparameters in which its configuration differs from the others (its run id when
+    two runs share a configuration and a seed). The reference policies are never renamed: they
+    have no configuration and are paired by name.
+    """
+    from .registry import REFERENCE_IDS
+
+    episodes = results.episodes
+    keys = [key for key in _POLICY_KEYS if key in episodes.columns]  # older tables lack "protocol"
+    if "algo" not in keys or "seed" not in episodes:
+        return
+    per_run = episodes.drop_duplicates("run_id")[[*keys, "seed", "run_id"]]
+    for group_key, group in per_run.groupby(keys, dropna=False, sort=False):
+        algo = group_key[-1]
+        if algo in REFERENCE_IDS or len(group) < 2:
+            continue
+        configs = {rid: dict(results.runs[rid].get("algo_config") or {}) for rid in group.run_id}
+        canonical = {rid: json.dumps(config, sort_keys=True, default=str) for rid, config in configs.items()}
+        if len(set(canonical.values())) > 1:
+            keys = sorted({key for config in configs.values() for key in config
+                           if len({json.dumps(c.get(key), sort_keys=True, default=str) for c in configs.values()}) > 1})
+            for rid, config in configs.items():
+                shown = ", ".join(f"{key}={json.dumps(config[key], default=str) if key in config else '-'}"
+                                  for key in keys)
+                results.variants[rid] = f"{algo} [{shown}]"
+        elif group.seed.duplicated().any():  # one configuration, a seed twice: keep both apart
+            for rid in group.run_id:
+                results.variants[rid] = f"{algo} [{rid}]"
+    if results.variants:
+        renamed = episodes.run_id.map(results.variants)
+        episodes["algo"] = renamed.fillna(episodes["algo"])
 
 
 def load_episodes(results_dir: str | Path) -> tuple[pd.DataFrame, list[dict[str, Any]]]:

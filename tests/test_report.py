@@ -201,6 +201,37 @@ def test_load_results_keeps_sound_runs_and_says_what_it_left_out(tmp_path):
     assert failed == results.failed
 
 
+def test_two_configurations_of_a_policy_are_never_pooled(tmp_path):
+    """A directory holding a policy under two configurations (an earlier budget beside the
+    current one) scores them as two policies, named by what differs; seeds of one
+    configuration stay one policy."""
+    _references(tmp_path)
+    old = {"epochs": 2, "frames": 1_500_000, "lr": 0.001}
+    new = {"epochs": 8, "frames": 1_000_000, "lr": 0.001}
+    for seed in (0, 1):
+        _write_run(tmp_path, "Toy-v0", "learner", [-40.0], seed=seed, run={"algo_config": old}, name=f"old{seed}")
+        _write_run(tmp_path, "Toy-v0", "learner", [-20.0], seed=seed, run={"algo_config": new}, name=f"new{seed}")
+    _write_run(tmp_path, "Toy-v0", "other", [-30.0], seed=0, run={"algo_config": old})
+    results = load_results(tmp_path)
+    assert results.variants == {**{f"old{s}": "learner [epochs=2, frames=1500000]" for s in (0, 1)},
+                                **{f"new{s}": "learner [epochs=8, frames=1000000]" for s in (0, 1)}}
+    table = summary_table(results.episodes, results.runs).set_index("algo")
+    assert table.loc["learner [epochs=2, frames=1500000]", "runs"] == 2
+    assert table.loc["learner [epochs=2, frames=1500000]", "mean_return"] == pytest.approx(-40.0)
+    assert table.loc["learner [epochs=8, frames=1000000]", "mean_return"] == pytest.approx(-20.0)
+    assert "learner" not in table.index and table.loc["other", "runs"] == 1
+    rows = _by_policy(_sections((write_report(tmp_path, tmp_path / "report", reps=50) / "leaderboard.md").read_text())["Toy-v0"])
+    assert {"learner [epochs=2, frames=1500000]", "learner [epochs=8, frames=1000000]", "other"} <= set(rows)
+    # One configuration with a seed run twice (under two run ids) is not counted as two seeds.
+    _write_run(tmp_path, "Toy-v0", "other", [-30.0], seed=0, run={"algo_config": old}, name="other-again")
+    labels = set(load_results(tmp_path).variants.values())
+    assert {label for label in labels if label.startswith("other")} == {"other [other-again]", f"other [{_run_name(tmp_path)}]"}
+
+
+def _run_name(root: Path) -> str:
+    return next(p.name for p in root.iterdir() if p.name.startswith("Toy-v0__other__"))
+
+
 def test_load_results_with_nothing_finished(tmp_path):
     with pytest.raises(ResultsError, match="not found"):
         load_results(tmp_path / "nowhere")
