@@ -248,13 +248,12 @@ def _label_variants(results: Results) -> None:
         if algo in REFERENCE_IDS or len(group) < 2:
             continue
         configs = {rid: dict(results.runs[rid].get("algo_config") or {}) for rid in group.run_id}
-        canonical = {rid: json.dumps(config, sort_keys=True, default=str) for rid, config in configs.items()}
-        if len(set(canonical.values())) > 1:
-            keys = sorted({key for config in configs.values() for key in config
-                           if len({json.dumps(c.get(key), sort_keys=True, default=str) for c in configs.values()}) > 1})
+        if len({json.dumps(config, sort_keys=True, default=str) for config in configs.values()}) > 1:
+            differing = sorted({key for config in configs.values() for key in config
+                                if len({json.dumps(c.get(key), sort_keys=True, default=str) for c in configs.values()}) > 1})
             for rid, config in configs.items():
                 shown = ", ".join(f"{key}={json.dumps(config[key], default=str) if key in config else '-'}"
-                                  for key in keys)
+                                  for key in differing)
                 results.variants[rid] = f"{algo} [{shown}]"
         elif group.seed.duplicated().any():  # one configuration, a seed twice: keep both apart
             for rid in group.run_id:
