@@ -106,3 +106,9 @@ def test_the_run_header_names_every_learners_quick_frames():
     capped = api.make_grid(envs=["Faces-v0"], algos=LEARNERS, quick=True, time_limit=50.0)
     assert "; time_limit=50.0)" in _budget_line(capped, LEARNERS)
     assert "full default budgets" in _budget_line(api.make_grid(envs=["Faces-v0"], algos=LEARNERS), LEARNERS)
+    # A learner's own frames option wins over the grid's budget, and the header says so.
+    own = api.make_grid(envs=["Faces-v0"], algos=LEARNERS, quick=True, algo_options={LEARNERS[0]: {"frames": 12_345}})
+    line = _budget_line(own, LEARNERS)
+    assert f"{LEARNERS[0]} 12,345" in line and f"({LEARNERS[0]}.frames=12,345 from the algorithm options)" in line
+    own = api.make_grid(envs=["Faces-v0"], algos=LEARNERS, algo_options={LEARNERS[0]: {"frames": 12_345}})
+    assert f"({LEARNERS[0]}.frames=12,345 from the algorithm options)" in _budget_line(own, LEARNERS)
