@@ -183,15 +183,22 @@ def _training_text(row) -> str:
 def _budget_line(grid: Any, learners: list[str]) -> str:
     """The run header's line on the learners' training budget (a learner's own ``frames`` or
     ``time_limit`` option, which wins over the grid's budget, is named too)."""
-    own = [f"{a}.{k}={grid.algo_options[a][k]:,}" for a in learners for k in ("frames", "time_limit")
+    own = [f"{a}.{k}={_number(grid.algo_options[a][k])}" for a in learners for k in ("frames", "time_limit")
            if k in grid.algo_options.get(a, {})]
     return _budget_text(grid, learners) + (f" ({', '.join(own)} from the algorithm options)" if own else "")
+
+
+def _number(value: Any) -> str:
+    """``value`` with thousands separators when it is a number (``none`` for no limit)."""
+    if value is None:
+        return "none"
+    return f"{value:,}" if isinstance(value, (int, float)) and not isinstance(value, bool) else str(value)
 
 
 def _budget_text(grid: Any, learners: list[str]) -> str:
     if grid.budget == "quick":
         frames = ", ".join(
-            f"{a} {grid.algo_options.get(a, {}).get('frames', grid.train_options(a).get('frames', 0)):,}"
+            f"{a} {_number(grid.algo_options.get(a, {}).get('frames', grid.train_options(a).get('frames', 0)))}"
             for a in learners
         )
         extra = {k: v for k, v in grid.train.items() if k != "frames"}

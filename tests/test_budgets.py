@@ -112,3 +112,5 @@ def test_the_run_header_names_every_learners_quick_frames():
     assert f"{LEARNERS[0]} 12,345" in line and f"({LEARNERS[0]}.frames=12,345 from the algorithm options)" in line
     own = api.make_grid(envs=["Faces-v0"], algos=LEARNERS, algo_options={LEARNERS[0]: {"frames": 12_345}})
     assert f"({LEARNERS[0]}.frames=12,345 from the algorithm options)" in _budget_line(own, LEARNERS)
+    no_cap = api.make_grid(envs=["Faces-v0"], algos=LEARNERS, quick=True, algo_options={LEARNERS[0]: {"time_limit": None}})
+    assert f"({LEARNERS[0]}.time_limit=none from the algorithm options)" in _budget_line(no_cap, LEARNERS)
