@@ -197,10 +197,7 @@ def _number(value: Any) -> str:
 
 def _budget_text(grid: Any, learners: list[str]) -> str:
     if grid.budget == "quick":
-        frames = ", ".join(
-            f"{a} {_number(grid.algo_options.get(a, {}).get('frames', grid.train_options(a).get('frames', 0)))}"
-            for a in learners
-        )
+        frames = ", ".join(f"{a} {_number(grid.cell_algo_options(a).get('frames', 0))}" for a in learners)
         extra = {k: v for k, v in grid.train.items() if k != "frames"}
         budget = f"the QUICK budget (frames: {frames}" + "".join(f"; {k}={v:,}" for k, v in sorted(extra.items())) + ")"
         hint = "; for each algorithm's full budget drop --quick (or run benchmarks/grids/full.toml)"

@@ -207,16 +207,21 @@ class Grid:
                         cells.append(self._cell(env_id, ref, self.seeds[0]))
         return cells
 
-    def _cell(self, env_id: str, algo: str, seed: int) -> Cell:
+    def cell_algo_options(self, algo: str) -> dict[str, Any]:
+        """The algorithm options of ``algo``'s cells: a learner's training-budget options
+        (:meth:`train_options`), then the grid's options for ``algo``, which win."""
         options = dict(self.algo_options.get(algo, {}))
         if algo_registry.get(algo).learns:
             options = {**self.train_options(algo), **options}
+        return options
+
+    def _cell(self, env_id: str, algo: str, seed: int) -> Cell:
         return Cell(
             env_id=env_id,
             algo=algo,
             seed=int(seed),
             env_options=dict(self.env_options),
-            algo_options=options,
+            algo_options=self.cell_algo_options(algo),
             protocol=self.protocol,
         )
 
