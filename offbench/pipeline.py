@@ -20,7 +20,6 @@ result (``last_failure.json``) and the old result stays.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 import shutil
@@ -46,6 +45,7 @@ from .results import (
     EPISODES_FILE,
     RUN_FILE,
     atomic_write_parquet,
+    canonical_json,
     file_sha256,
     read_run,
     versions,
@@ -80,10 +80,6 @@ _STAGING = ".staging"
 ID_COLUMNS = ("run_id", "env_id", "env_config", "algo", "seed")
 
 
-def _canonical(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
-
-
 @dataclass(frozen=True)
 class Cell:
     """One (env, algorithm, seed, options) combination of a grid.
@@ -107,7 +103,7 @@ class Cell:
     @property
     def env_config(self) -> str:
         """Canonical JSON of the env options ("" when none): episodes pair only within one."""
-        return _canonical(self.env_options) if self.env_options else ""
+        return canonical_json(self.env_options) if self.env_options else ""
 
     def config(self) -> dict[str, Any]:
         """Everything that decides this cell's results (besides code and inputs)."""
@@ -122,7 +118,7 @@ class Cell:
 
     def config_hash(self) -> str:
         """Short hash of :meth:`config`."""
-        return hashlib.blake2b(_canonical(self.config()).encode(), digest_size=6).hexdigest()
+        return hashlib.blake2b(canonical_json(self.config()).encode(), digest_size=6).hexdigest()
 
     @property
     def run_id(self) -> str:
@@ -130,7 +126,7 @@ class Cell:
         base = f"{self.env_id}__{self.algo}__seed{self.seed}"
         if self.env_options or self.algo_options or self.protocol != EvalProtocol():
             extra = {k: v for k, v in self.config().items() if k not in ("env_id", "algo", "seed")}
-            base += "__" + hashlib.blake2b(_canonical(extra).encode(), digest_size=4).hexdigest()
+            base += "__" + hashlib.blake2b(canonical_json(extra).encode(), digest_size=4).hexdigest()
         return base
 
 
@@ -376,7 +372,7 @@ def _why_stale(previous: dict[str, Any] | None, fingerprint: dict[str, Any], run
     if not isinstance(old, dict):
         return "it was made by an older offbench (no fingerprint)"
     for part, reason in _FINGERPRINT_PARTS.items():
-        if _canonical(old.get(part)) != _canonical(fingerprint.get(part)):
+        if canonical_json(old.get(part)) != canonical_json(fingerprint.get(part)):
             if part == "inputs":
                 changed = sorted(
                     s for s in set(old.get("inputs", {})) | set(fingerprint["inputs"])

@@ -221,6 +221,11 @@ def load_results(results_dir: str | Path) -> Results:
     return results
 
 
+def canonical_json(obj: Any) -> str:
+    """One text per value, whatever the key order: what run ids and fingerprints compare."""
+    return json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
+
+
 #: Columns that make one policy's runs comparable: the block (env, its options, the protocol) and the policy.
 _POLICY_KEYS = ("env_id", "env_config", "protocol", "algo")
 
@@ -248,9 +253,9 @@ def _label_variants(results: Results) -> None:
         if algo in REFERENCE_IDS or len(group) < 2:
             continue
         configs = {rid: dict(results.runs[rid].get("algo_config") or {}) for rid in group.run_id}
-        if len({json.dumps(config, sort_keys=True, default=str) for config in configs.values()}) > 1:
+        if len({canonical_json(config) for config in configs.values()}) > 1:
             differing = sorted({key for config in configs.values() for key in config
-                                if len({json.dumps(c.get(key), sort_keys=True, default=str) for c in configs.values()}) > 1})
+                                if len({canonical_json(c.get(key)) for c in configs.values()}) > 1})
             for rid, config in configs.items():
                 shown = ", ".join(f"{key}={json.dumps(config[key], default=str) if key in config else '-'}"
                                   for key in differing)
