@@ -25,6 +25,7 @@ __all__ = [
     "RecurrentActorCritic",
     "RecurrentCollectorPolicy",
     "SegmentLSTMModule",
+    "Tanh",
 ]
 
 #: Actions of every offloading env: reuse robot, reuse cloud, query robot, query cloud.
@@ -36,7 +37,42 @@ def observation_size(env: Any) -> int:
     return int(env.observation_spec["observation"].shape[-1])
 
 
-def mlp(in_features: int, hidden: tuple[int, ...], out_features: int, activation: type[nn.Module] = nn.Tanh,
+class _SigmoidTanh(torch.autograd.Function):
+    """tanh(x) = 2 sigmoid(2x) - 1, with tanh's own backward (from the output)."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(x):
+        return torch.sigmoid(x * 2).mul_(2).sub_(1)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.save_for_backward(output)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (y,) = ctx.saved_tensors
+        return torch.ops.aten.tanh_backward(grad, y)
+
+
+class Tanh(nn.Module):
+    """The hyperbolic tangent, computed as ``2 * sigmoid(2x) - 1``: the same function as
+    :class:`torch.nn.Tanh` (to 2e-7), at a third of its cost on the CPU.
+
+    PyTorch's CPU ``tanh`` kernel runs element by element here (about 2.6 ns per float32 on one
+    core, whatever ``ATEN_CPU_CAPABILITY`` says) while ``sigmoid`` is vectorised (0.4 ns); on a
+    2048 x 64 activation ``torch.tanh`` took 347 us against 110 us for this, forward and backward
+    452 us against 216 us. It was the costliest kernel of a ppo update, ahead of the matrix
+    products (benchmarks/profile_train.py). The backward is ``tanh_backward`` of the output, as
+    for ``torch.tanh``.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return _SigmoidTanh.apply(x)
+
+
+def mlp(in_features: int, hidden: tuple[int, ...], out_features: int, activation: type[nn.Module] = Tanh,
         head_gain: float = 0.01) -> nn.Sequential:
     """A plain MLP with orthogonal initialisation (the paper's initialiser).
 

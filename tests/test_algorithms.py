@@ -360,6 +360,25 @@ def test_the_training_collector_policy_zeroes_the_state_of_fresh_episodes():
     assert not torch.allclose(ignored["logits"][0], fast["logits"][0])
 
 
+def test_the_sigmoid_tanh_is_torchs_tanh_in_value_and_gradient():
+    """models.Tanh (2 sigmoid(2x) - 1) against torch.tanh: values and gradients to float32 rounding
+    over the whole range, including saturation; an exact gradient in float64; under vmap."""
+    from offbench.algorithms.models import Tanh, _SigmoidTanh, mlp
+
+    x = torch.cat([torch.linspace(-30, 30, 20001), torch.tensor([0.0, 1e-8, -1e-8])]).requires_grad_()
+    ours, theirs = Tanh()(x), torch.tanh(x)
+    assert (ours - theirs).abs().max() < 3e-7
+    assert ours.abs().max() <= 1.0
+    g = torch.randn_like(x)
+    (grad_ours,) = torch.autograd.grad(ours, x, g)
+    (grad_theirs,) = torch.autograd.grad(theirs, x, g)
+    assert torch.allclose(grad_ours, grad_theirs, atol=2e-6)
+    assert torch.autograd.gradcheck(_SigmoidTanh.apply, (torch.randn(40, dtype=torch.float64, requires_grad=True),))
+    batch = torch.randn(3, 6)
+    assert torch.allclose(torch.func.vmap(Tanh())(batch), torch.tanh(batch), atol=3e-7)
+    assert isinstance(mlp(4, (8,), 2)[1], Tanh)  # the policy-gradient MLPs use it
+
+
 @pytest.mark.parametrize("mode", ["recurrent", "recurrent-uncut", "step", "rows-3d", "one-row", "no-state", "no-bias"])
 def test_the_segment_lstm_computes_what_torchrls_lstm_module_computes(mode):
     """SegmentLSTMModule against LSTMModule on the same nn.LSTM: rows cut at random steps by
