@@ -226,6 +226,10 @@ class RecurrentActorCritic(TensorDictModuleBase):
         env: the env (models are sized from its specs).
         lstm_hidden: LSTM width (64 in the paper).
         fc_hidden: width of the layer after the LSTM (256 in the paper).
+
+    The FC layers keep :class:`torch.nn.Tanh`: :class:`Tanh` made no measurable difference to these
+    learners' speed (their time goes to the LSTMs), and it moves their training by float rounding,
+    which alone moved quick-budget scores on Faces-Staged-v0 by up to 0.07 (README, "Speed").
     """
 
     recurrent = True
@@ -235,15 +239,15 @@ class RecurrentActorCritic(TensorDictModuleBase):
         self.actor = masked_actor(
             TensorDictSequential(
                 lstm_trunk(env, lstm_hidden, "actor", "actor_embed"),
-                TensorDictModule(mlp(lstm_hidden, (fc_hidden,), N_ACTIONS), in_keys=["actor_embed"],
+                TensorDictModule(mlp(lstm_hidden, (fc_hidden,), N_ACTIONS, activation=nn.Tanh), in_keys=["actor_embed"],
                                  out_keys=["logits"]),
             )
         )
         self.critic_trunk = lstm_trunk(env, lstm_hidden, "critic", "critic_embed")
         self.critic = TensorDictSequential(
             self.critic_trunk,
-            TensorDictModule(mlp(lstm_hidden, (fc_hidden,), 1, head_gain=1.0), in_keys=["critic_embed"],
-                             out_keys=["state_value"]),
+            TensorDictModule(mlp(lstm_hidden, (fc_hidden,), 1, head_gain=1.0, activation=nn.Tanh),
+                             in_keys=["critic_embed"], out_keys=["state_value"]),
         )
         self.in_keys = self.actor.in_keys
         self.out_keys = self.actor.out_keys
