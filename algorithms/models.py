@@ -229,7 +229,7 @@ class RecurrentActorCritic(TensorDictModuleBase):
 
     The FC layers keep :class:`torch.nn.Tanh`: :class:`Tanh` made no measurable difference to these
     learners' speed (their time goes to the LSTMs), and it moves their training by float rounding,
-    which alone moved quick-budget scores on Faces-Staged-v0 by up to 0.07 (README, "Speed").
+    which alone moved quick-budget scores on Faces-Staged-v0 by up to 0.07 (README, "Current results").
     """
 
     recurrent = True
