@@ -26,8 +26,8 @@ from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import A2CLoss
 from torchrl.objectives.value import GAE
 
-from ..registry import AlgoEntry, BuildContext
-from .common import (
+from offbench.registry import AlgoEntry, BuildContext
+from offbench.algorithms.common import (
     TrainLog,
     env_minibatches,
     frames_budget,
@@ -40,7 +40,7 @@ from .common import (
     train_env,
     weights_loader,
 )
-from .models import RecurrentActorCritic
+from offbench.algorithms.models import RecurrentActorCritic
 
 __all__ = ["A2C_LSTM", "train_a2c"]
 

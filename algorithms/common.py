@@ -24,8 +24,8 @@ from torchrl.collectors import Collector
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.modules.utils import get_primers_from_module
 
-from ..atomic import atomic_write
-from ..options import Option
+from offbench.atomic import atomic_write
+from offbench.options import Option
 
 __all__ = [
     "WEIGHTS_FILE",

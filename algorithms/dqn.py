@@ -21,8 +21,8 @@ from torchrl.envs import RewardSum, TransformedEnv
 from torchrl.modules import EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, SoftUpdate
 
-from ..registry import AlgoEntry, BuildContext
-from .common import (
+from offbench.registry import AlgoEntry, BuildContext
+from offbench.algorithms.common import (
     TrainLog,
     frames_budget,
     learner_options,
@@ -33,7 +33,7 @@ from .common import (
     train_env,
     weights_loader,
 )
-from .models import N_ACTIONS, mlp, observation_size
+from offbench.algorithms.models import N_ACTIONS, mlp, observation_size
 
 __all__ = ["QPolicy", "DQN", "train_dqn"]
 

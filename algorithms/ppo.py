@@ -19,8 +19,8 @@ from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from ..registry import AlgoEntry, BuildContext
-from .common import (
+from offbench.registry import AlgoEntry, BuildContext
+from offbench.algorithms.common import (
     TrainLog,
     env_minibatches,
     frames_budget,
@@ -33,7 +33,7 @@ from .common import (
     train_env,
     weights_loader,
 )
-from .models import MLPActorCritic, RecurrentActorCritic
+from offbench.algorithms.models import MLPActorCritic, RecurrentActorCritic
 
 __all__ = ["PPO", "PPO_LSTM", "train_ppo"]
 

@@ -15,8 +15,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from ..options import Option
-from ..registry import AlgoEntry, BuildContext
+from offbench.options import Option
+from offbench.registry import AlgoEntry, BuildContext
 
 __all__ = [
     "HeuristicPolicy",
@@ -254,7 +254,7 @@ def sweep_on_validation(
     Returns:
         ``(best value, {value: mean validation return})``; ties go to the first value.
     """
-    from ..evaluation import EvalProtocol, play_schedule
+    from offbench.evaluation import EvalProtocol, play_schedule
 
     base = ctx.protocol or EvalProtocol()
     probe = ctx.make_env(split="val", num_envs=1)

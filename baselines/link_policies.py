@@ -28,9 +28,9 @@ from typing import Any
 
 import torch
 
-from ..options import Option
-from ..registry import AlgoEntry, BuildContext
-from .heuristics import QUERY_CLOUD, QUERY_ROBOT, REUSE_CLOUD, REUSE_ROBOT, HeuristicPolicy, sweep_on_validation
+from offbench.options import Option
+from offbench.registry import AlgoEntry, BuildContext
+from offbench.baselines.heuristics import QUERY_CLOUD, QUERY_ROBOT, REUSE_CLOUD, REUSE_ROBOT, HeuristicPolicy, sweep_on_validation
 
 __all__ = [
     "StreamPolicy",

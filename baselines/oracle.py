@@ -15,9 +15,9 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from ..envs.network import FixedBudget
-from ..registry import AlgoEntry
-from .oracle_dp import solve_oracle
+from offbench.envs.network import FixedBudget
+from offbench.registry import AlgoEntry
+from offbench.baselines.oracle_dp import solve_oracle
 
 __all__ = ["OraclePolicy", "ORACLE"]
 

@@ -65,9 +65,9 @@ from dataclasses import dataclass
 
 import torch
 
-from ..envs.network import LinkPlan
-from ..envs.rewards import LOSSES, NO_PREDICTION, RewardModel
-from ..threads import torch_threads
+from offbench.envs.network import LinkPlan
+from offbench.envs.rewards import LOSSES, NO_PREDICTION, RewardModel
+from offbench.threads import torch_threads
 
 __all__ = ["OracleSolution", "solve_oracle", "PROTOCOLS"]
 

@@ -22,9 +22,9 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from .network import LOST, BudgetModel, FixedBudget, InstantLink, Link, LinkPlan, LinkPlanError
-from .rewards import NO_PREDICTION, RewardModel, reward_preset
-from .traces import TraceBank
+from offbench.envs.network import LOST, BudgetModel, FixedBudget, InstantLink, Link, LinkPlan, LinkPlanError
+from offbench.envs.rewards import NO_PREDICTION, RewardModel, reward_preset
+from offbench.envs.traces import TraceBank
 
 __all__ = ["OffloadEnv", "PROTOCOLS", "budget_from_fraction", "DEFAULT_BUDGET_FRACS"]
 

@@ -11,7 +11,7 @@ import math
 
 import torch
 
-from .traces import TraceBank
+from offbench.envs.traces import TraceBank
 
 __all__ = ["synthetic_bank"]
 

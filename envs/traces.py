@@ -30,9 +30,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from ..registry import SPLITS
+from offbench.registry import SPLITS
 
-from ..atomic import atomic_write
+from offbench.atomic import atomic_write
 
 __all__ = [
     "TraceBank",

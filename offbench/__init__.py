@@ -13,8 +13,8 @@ docs/api.md documents the API.
 
 from __future__ import annotations
 
-from .building import make_env
-from .registry import (
+from offbench.building import make_env
+from offbench.registry import (
     SPLITS,
     AlgoEntry,
     BuildContext,
@@ -47,21 +47,21 @@ __all__ = [
 
 def run(*args, **kwargs):
     """Run a grid exactly as ``offbench run`` does (see :func:`offbench.api.run` and docs/api.md)."""
-    from .api import run as _run
+    from offbench.api import run as _run
 
     return _run(*args, **kwargs)
 
 
 def load_results(results_dir):
     """Every finished run under a directory, and what was left out (see docs/api.md)."""
-    from .results import load_results as _load
+    from offbench.results import load_results as _load
 
     return _load(results_dir)
 
 
 def summary(episodes):
     """The one aggregation of episodes into policy scores (the CLI summary's table)."""
-    from .scores import summary_table
+    from offbench.scores import summary_table
 
     return summary_table(episodes)
 

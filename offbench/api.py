@@ -24,11 +24,11 @@ from typing import Any
 
 import pandas as pd
 
-from .evaluation import EvalProtocol
-from .grid import Grid, GridError, available_cpus, load_grid, parse_workers
-from .pipeline import Cell, CellOutcome, CheckedCell, check_cells, run_grid
-from .registry import REFERENCE_IDS
-from .results import EPISODES_FILE, ResultsError
+from offbench.evaluation import EvalProtocol
+from offbench.grid import Grid, GridError, available_cpus, load_grid, parse_workers
+from offbench.pipeline import Cell, CellOutcome, CheckedCell, check_cells, run_grid
+from offbench.registry import REFERENCE_IDS
+from offbench.results import EPISODES_FILE, ResultsError
 
 __all__ = ["run", "plan", "Plan", "RunResult"]
 
@@ -189,7 +189,7 @@ def plan(
 
 
 def _check_executor(executor: str, address: str | None) -> None:
-    from .pipeline import EXECUTORS
+    from offbench.pipeline import EXECUTORS
 
     if executor not in EXECUTORS:
         raise GridError(f"unknown executor {executor!r}; choose one of {', '.join(EXECUTORS)}")
@@ -199,7 +199,7 @@ def _check_executor(executor: str, address: str | None) -> None:
         if not str(address).strip():
             raise GridError("--address is empty")
     if executor == "ray":
-        from .ray_executor import require_ray
+        from offbench.ray_executor import require_ray
 
         require_ray()
 

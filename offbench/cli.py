@@ -88,7 +88,7 @@ def _grid_arguments(args: argparse.Namespace) -> dict[str, Any]:
             raise BadInput("--out is empty")
         kwargs["out"] = args.out
     if args.workers is not None:
-        from .grid import GridError, parse_workers
+        from offbench.grid import GridError, parse_workers
 
         try:
             parse_workers(args.workers, "--workers")
@@ -127,8 +127,8 @@ def _print_summary(console, result, requested: set[str]) -> None:
     """The summary of a run: one table per block (env, env options, protocol), never pooled."""
     from rich.table import Table
 
-    from .results import read_run
-    from .scores import block_label, summary_table
+    from offbench.results import read_run
+    from offbench.scores import block_label, summary_table
 
     if result.episodes.empty:
         console.print("no summary: no cell finished")
@@ -214,9 +214,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from . import api
-    from .pipeline import quiet_torchrl
-    from .registry import algo_registry, env_registry
+    from offbench import api
+    from offbench.pipeline import quiet_torchrl
+    from offbench.registry import algo_registry, env_registry
 
     quiet_torchrl()
     # Logs and CI have no terminal width; a fixed one keeps the table readable there.
@@ -281,7 +281,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     import pandas as pd
 
-    from .pipeline import reevaluate
+    from offbench.pipeline import reevaluate
 
     new, stored = reevaluate(args.run_dir)
     columns = [c for c in stored.columns if c in new.columns]
@@ -316,7 +316,7 @@ def _describe_option(option: Any) -> str:
 
 
 def _list_options(ids: list[str]) -> int:
-    from .registry import RESERVED_ENV_OPTIONS, algo_registry, env_registry
+    from offbench.registry import RESERVED_ENV_OPTIONS, algo_registry, env_registry
 
     known = env_registry.ids() + algo_registry.ids()
     for name in ids:
@@ -345,7 +345,7 @@ def _list_options(ids: list[str]) -> int:
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
-    from .registry import algo_registry, env_registry
+    from offbench.registry import algo_registry, env_registry
 
     if args.ids:
         return _list_options(args.ids)
@@ -370,7 +370,7 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
 # -------------------------------------------------------------------------- traces
 def _cmd_traces_export(args: argparse.Namespace) -> int:
-    from . import make_env
+    from offbench import make_env
 
     out = Path(args.out)
     if not args.out.strip():
@@ -386,7 +386,7 @@ def _cmd_traces_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_traces_link_examples(args: argparse.Namespace) -> int:
-    from .envs.links.mahimahi import EXAMPLE_TRACES, read_mahimahi, write_example_traces
+    from offbench.envs.links.mahimahi import EXAMPLE_TRACES, read_mahimahi, write_example_traces
 
     if not args.out.strip():
         raise BadInput("--out is empty")
@@ -410,7 +410,7 @@ def _cmd_traces_link_examples(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     import shlex
 
-    from .report import write_report
+    from offbench.report import write_report
 
     # The command as the user could retype it, for the report's provenance block.
     command = ["offbench", "report", args.results_dir]
@@ -501,7 +501,7 @@ def _parser() -> argparse.ArgumentParser:
     examples.add_argument("--seconds", type=float, default=60.0, help="length of each trace before it loops (default 60)")
     examples.add_argument("--key", type=int, default=0, help="key of the generated link episode (default 0)")
     examples.set_defaults(func=_cmd_traces_link_examples)
-    from .envs.video.builder import register_cli as register_video_cli
+    from offbench.envs.video.builder import register_cli as register_video_cli
     register_video_cli(traces_sub)
 
     report = sub.add_parser(
@@ -518,9 +518,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _user_error_types() -> tuple[type[BaseException], ...]:
-    from .registry import BrokenEntryError, UnknownIdError
+    from offbench.registry import BrokenEntryError, UnknownIdError
 
-    from .ray_executor import RayUnavailableError
+    from offbench.ray_executor import RayUnavailableError
 
     return (BadInput, ValueError, LookupError, UnknownIdError, BrokenEntryError, OSError, RayUnavailableError)
 

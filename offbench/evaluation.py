@@ -20,7 +20,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType
 
-from .envs.offload import DEFAULT_BUDGET_FRACS, budget_from_fraction
+from offbench.envs.offload import DEFAULT_BUDGET_FRACS, budget_from_fraction
 
 __all__ = [
     "EvalProtocol",

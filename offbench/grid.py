@@ -37,11 +37,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .evaluation import EvalProtocol
-from .options import Option, OptionError
-from .pipeline import Cell
-from .registry import REFERENCE_IDS, algo_registry, env_registry
-from .threads import cell_thread_count
+from offbench.evaluation import EvalProtocol
+from offbench.options import Option, OptionError
+from offbench.pipeline import Cell
+from offbench.registry import REFERENCE_IDS, algo_registry, env_registry
+from offbench.threads import cell_thread_count
 
 __all__ = [
     "Grid",

@@ -36,12 +36,12 @@ from typing import Any
 import pandas as pd
 import torch
 
-from .atomic import atomic_write_json
-from .building import check_env_options, make_env, resolve_algo_config
-from .evaluation import EPISODE_COLUMNS, ActionCheck, EvalProtocol, evaluate_policy
-from .options import OptionError
-from .registry import AlgoEntry, BuildContext, algo_registry, env_registry
-from .results import (
+from offbench.atomic import atomic_write_json
+from offbench.building import check_env_options, make_env, resolve_algo_config
+from offbench.evaluation import EPISODE_COLUMNS, ActionCheck, EvalProtocol, evaluate_policy
+from offbench.options import OptionError
+from offbench.registry import AlgoEntry, BuildContext, algo_registry, env_registry
+from offbench.results import (
     EPISODES_FILE,
     RUN_FILE,
     atomic_write_parquet,
@@ -50,7 +50,7 @@ from .results import (
     read_run,
     versions,
 )
-from .threads import torch_threads
+from offbench.threads import torch_threads
 
 __all__ = [
     "Cell",
@@ -567,7 +567,7 @@ def _publish(staging: Path, run_dir: Path) -> None:
 
 def _train_budget(entry: AlgoEntry, cell: Cell, config: dict[str, Any]) -> dict[str, Any]:
     """The training budget a learner uses and its name: the default, the quick one, or custom."""
-    from .grid import quick_train
+    from offbench.grid import quick_train
 
     given = {k: cell.algo_options[k] for k in ("frames", "time_limit") if k in cell.algo_options}
     if not given:
@@ -752,7 +752,7 @@ def run_grid(
     out.mkdir(parents=True, exist_ok=True)
     outcomes: dict[int, CellOutcome] = {}
     if executor == "ray":
-        from .ray_executor import run_on_ray
+        from offbench.ray_executor import run_on_ray
 
         outcomes = run_on_ray(items, out, resume=resume, on_done=on_done, workers=workers, address=address,
                               order=dispatch_order(items))

@@ -36,7 +36,7 @@ def require_ray() -> Any:
 
 
 def _task(item: Any, out_dir: str, resume: bool) -> Any:
-    from .pipeline import CheckedCell, run_cell
+    from offbench.pipeline import CheckedCell, run_cell
 
     if isinstance(item, CheckedCell):
         return run_cell(item.cell, out_dir, resume=resume, fingerprint=item.fingerprint)
@@ -64,7 +64,7 @@ def run_on_ray(
         address: an existing cluster (``"auto"`` or ``"host:port"``), or None.
         order: positions of ``items`` in the order to submit them (default: as given).
     """
-    from .pipeline import CellOutcome, CheckedCell
+    from offbench.pipeline import CellOutcome, CheckedCell
 
     ray = require_ray()
     started_here = not ray.is_initialized()

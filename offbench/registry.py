@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any, Generic, TypeVar
 
-from .options import Option, infer_options
+from offbench.options import Option, infer_options
 
 __all__ = [
     "EnvEntry",

@@ -18,7 +18,7 @@ from typing import Any
 
 import pandas as pd
 
-from .atomic import atomic_write, atomic_write_json, atomic_write_text
+from offbench.atomic import atomic_write, atomic_write_json, atomic_write_text
 
 __all__ = [
     "atomic_write_text",
@@ -241,7 +241,7 @@ def _label_variants(results: Results) -> None:
     two runs share a configuration and a seed). The reference policies are never renamed: they
     have no configuration and are paired by name.
     """
-    from .registry import REFERENCE_IDS
+    from offbench.registry import REFERENCE_IDS
 
     episodes = results.episodes
     keys = [key for key in _POLICY_KEYS if key in episodes.columns]  # older tables lack "protocol"
@@ -311,7 +311,7 @@ def versions() -> dict[str, Any]:
     import torch
     import torchrl
 
-    from . import __version__
+    from offbench import __version__
 
     return {
         "offbench": __version__,

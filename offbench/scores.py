@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import stats
+from offbench import stats
 
 __all__ = [
     "REFERENCE_ALGOS",
@@ -74,7 +74,7 @@ def with_block_columns(episodes: pd.DataFrame) -> pd.DataFrame:
 def block_label(env_id: str, env_config: str = "", protocol: str = "") -> str:
     """A block's title: the env id, its options (canonical JSON) and its protocol, when it is
     known and not the paper's (100 traces x budgets {0.1, 0.2, 0.5, 0.7, 1.0} x 4 trials)."""
-    from .evaluation import EvalProtocol
+    from offbench.evaluation import EvalProtocol
 
     label = f"{env_id} {env_config}" if env_config else str(env_id)
     return f"{label}, protocol {protocol}" if protocol and protocol != EvalProtocol().label else label

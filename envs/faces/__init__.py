@@ -16,12 +16,12 @@
 
 from __future__ import annotations
 
-from .cache import build_face_banks, build_face_data
-from .config import DEFAULT_SPLIT_SIZES, FaceDataConfig
-from .embeddings import IMAGE_SPLITS, FaceEmbeddings, generate_face_embeddings, load_face_embeddings
-from .models import CLOUD_MODELS, CloudSVM, FaceModel, RobotModel
-from .scenario import FACES_OPTIONS, FACES_STAGED_V0, FACES_V0, make_faces
-from .streams import FaceStreams, generate_face_traces, sample_face_streams
+from offbench.envs.faces.cache import build_face_banks, build_face_data
+from offbench.envs.faces.config import DEFAULT_SPLIT_SIZES, FaceDataConfig
+from offbench.envs.faces.embeddings import IMAGE_SPLITS, FaceEmbeddings, generate_face_embeddings, load_face_embeddings
+from offbench.envs.faces.models import CLOUD_MODELS, CloudSVM, FaceModel, RobotModel
+from offbench.envs.faces.scenario import FACES_OPTIONS, FACES_STAGED_V0, FACES_V0, make_faces
+from offbench.envs.faces.streams import FaceStreams, generate_face_traces, sample_face_streams
 
 __all__ = [
     "make_faces",

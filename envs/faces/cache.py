@@ -13,11 +13,11 @@ import functools
 from collections.abc import Mapping
 from pathlib import Path
 
-from ..traces import SPLITS, TraceBank
-from .config import DEFAULT_SPLIT_SIZES, FaceDataConfig
-from .embeddings import FaceEmbeddings, generate_face_embeddings, load_face_embeddings
-from .models import CLOUD_MODELS, CloudSVM, RobotModel
-from .streams import check_trace_args, generate_face_traces
+from offbench.envs.traces import SPLITS, TraceBank
+from offbench.envs.faces.config import DEFAULT_SPLIT_SIZES, FaceDataConfig
+from offbench.envs.faces.embeddings import FaceEmbeddings, generate_face_embeddings, load_face_embeddings
+from offbench.envs.faces.models import CLOUD_MODELS, CloudSVM, RobotModel
+from offbench.envs.faces.streams import check_trace_args, generate_face_traces
 
 __all__ = ["build_face_data", "build_face_banks"]
 

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .seeding import check_seed
+from offbench.envs.faces.seeding import check_seed
 
 __all__ = ["FaceDataConfig", "DEFAULT_SPLIT_SIZES", "jsonable"]
 

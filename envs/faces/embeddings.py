@@ -74,9 +74,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from scipy.special import ndtri
 
-from ...atomic import atomic_write
-from .config import FaceDataConfig, jsonable
-from .seeding import STREAM_EMBEDDINGS, random_stream
+from offbench.atomic import atomic_write
+from offbench.envs.faces.config import FaceDataConfig, jsonable
+from offbench.envs.faces.seeding import STREAM_EMBEDDINGS, random_stream
 
 __all__ = [
     "FaceEmbeddings",

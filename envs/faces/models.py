@@ -23,9 +23,9 @@ import numpy as np
 import torch
 from sklearn.svm import SVC
 
-from .config import FaceDataConfig
-from .embeddings import FaceEmbeddings
-from .seeding import (
+from offbench.envs.faces.config import FaceDataConfig
+from offbench.envs.faces.embeddings import FaceEmbeddings
+from offbench.envs.faces.seeding import (
     STREAM_CLOUD_SVC,
     STREAM_ROBOT_ROWS,
     STREAM_ROBOT_SVC,

@@ -14,15 +14,15 @@ import inspect
 import re
 from typing import Any
 
-from ...options import Option
-from ...registry import EnvEntry
-from ..links import make_link, network_option
-from ..offload import DEFAULT_BUDGET_FRACS, OffloadEnv
-from ..rewards import LOSSES, REWARD_PRESETS, reward_preset
-from ..traces import SPLIT_PLACEHOLDER, check_trace_path, load_split_traces
-from .cache import build_face_banks
-from .config import DEFAULT_SPLIT_SIZES, FaceDataConfig
-from .models import CLOUD_MODELS
+from offbench.options import Option
+from offbench.registry import EnvEntry
+from offbench.envs.links import make_link, network_option
+from offbench.envs.offload import DEFAULT_BUDGET_FRACS, OffloadEnv
+from offbench.envs.rewards import LOSSES, REWARD_PRESETS, reward_preset
+from offbench.envs.traces import SPLIT_PLACEHOLDER, check_trace_path, load_split_traces
+from offbench.envs.faces.cache import build_face_banks
+from offbench.envs.faces.config import DEFAULT_SPLIT_SIZES, FaceDataConfig
+from offbench.envs.faces.models import CLOUD_MODELS
 
 _PLACEHOLDER = re.compile(r"\{[^{}]*\}")
 

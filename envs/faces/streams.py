@@ -17,11 +17,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..traces import SPLITS, TraceBank
-from .config import jsonable
-from .embeddings import FaceEmbeddings
-from .models import CLOUD_MODELS, CloudSVM, FaceModel
-from .seeding import SPLIT_STREAM_KEYS, STREAM_TRACES, check_seed, random_stream
+from offbench.envs.traces import SPLITS, TraceBank
+from offbench.envs.faces.config import jsonable
+from offbench.envs.faces.embeddings import FaceEmbeddings
+from offbench.envs.faces.models import CLOUD_MODELS, CloudSVM, FaceModel
+from offbench.envs.faces.seeding import SPLIT_STREAM_KEYS, STREAM_TRACES, check_seed, random_stream
 
 __all__ = [
     "FaceStreams",

@@ -29,13 +29,13 @@ import numpy as np
 import pandas as pd
 import torch
 
-from ...atomic import atomic_write
-from ..traces import TraceBank
-from .cache import cache_dir, cache_key
-from .features import FeatureSpec
-from .models import ModelConfig, fit_cloud_model, fit_robot_model
-from .scanner import ScannerSpec
-from .scans import (
+from offbench.atomic import atomic_write
+from offbench.envs.traces import TraceBank
+from offbench.envs.lidar.cache import cache_dir, cache_key
+from offbench.envs.lidar.features import FeatureSpec
+from offbench.envs.lidar.models import ModelConfig, fit_cloud_model, fit_robot_model
+from offbench.envs.lidar.scanner import ScannerSpec
+from offbench.envs.lidar.scans import (
     DATA_SPLITS,
     BYTES_PER_POINT,
     DriveSet,
@@ -45,7 +45,7 @@ from .scans import (
     scan_table_from_point_clouds,
     simulate_scan_table,
 )
-from .world import CLASS_NAMES, WorldConfig
+from offbench.envs.lidar.world import CLASS_NAMES, WorldConfig
 
 __all__ = [
     "GENERATOR",

@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from .scanner import ScannerSpec
+from offbench.envs.lidar.scanner import ScannerSpec
 
 __all__ = [
     "FeatureSpec",

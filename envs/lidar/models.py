@@ -25,7 +25,7 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from threadpoolctl import threadpool_limits
 
-from .world import CLASS_NAMES
+from offbench.envs.lidar.world import CLASS_NAMES
 
 __all__ = ["ModelConfig", "ScanClassifier", "fit_robot_model", "fit_cloud_model"]
 

@@ -12,8 +12,8 @@ from collections.abc import Iterator
 import numpy as np
 import torch
 
-from .scanner import Obstacles, ScannerSpec, cast_scans
-from .world import Drive
+from offbench.envs.lidar.scanner import Obstacles, ScannerSpec, cast_scans
+from offbench.envs.lidar.world import Drive
 
 __all__ = ["drive_obstacles", "scan_drive", "scan_seed"]
 

@@ -33,8 +33,8 @@ import numpy as np
 import pandas as pd
 import torch
 
-from ...threads import torch_threads
-from .features import (
+from offbench.threads import torch_threads
+from offbench.envs.lidar.features import (
     ROBOT_FEATURE_NAMES,
     FeatureSpec,
     cloud_features,
@@ -44,9 +44,9 @@ from .features import (
     robot_features,
     scan_change,
 )
-from .render import scan_drive
-from .scanner import ScannerSpec
-from .world import CLASS_NAMES, WorldConfig, simulate_drive
+from offbench.envs.lidar.render import scan_drive
+from offbench.envs.lidar.scanner import ScannerSpec
+from offbench.envs.lidar.world import CLASS_NAMES, WorldConfig, simulate_drive
 
 __all__ = [
     "DATA_SPLITS",

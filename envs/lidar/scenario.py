@@ -26,14 +26,14 @@ from typing import Any
 
 import torch
 
-from ...options import Option, validate_options
-from ...registry import EnvEntry
-from ..links import make_link, network_option
-from ..offload import DEFAULT_BUDGET_FRACS, OffloadEnv
-from ..rewards import LOSSES, REWARD_PRESETS, reward_preset
-from ..traces import TraceBank
-from .banks import LidarDataConfig, build_lidar_banks
-from .scans import DATA_SPLITS
+from offbench.options import Option, validate_options
+from offbench.registry import EnvEntry
+from offbench.envs.links import make_link, network_option
+from offbench.envs.offload import DEFAULT_BUDGET_FRACS, OffloadEnv
+from offbench.envs.rewards import LOSSES, REWARD_PRESETS, reward_preset
+from offbench.envs.traces import TraceBank
+from offbench.envs.lidar.banks import LidarDataConfig, build_lidar_banks
+from offbench.envs.lidar.scans import DATA_SPLITS
 
 __all__ = ["make_lidar", "LIDAR_V0", "LIDAR_SHARED_V0", "lidar_options", "DEFAULT_NETWORKS"]
 

@@ -19,20 +19,20 @@ cellular), :mod:`.mahimahi` (trace files), :mod:`.calibration` (stream figures).
 
 from __future__ import annotations
 
-from .calibration import (
+from offbench.envs.links.calibration import (
     StreamFigures,
     mathis_throughput_mbps,
     stream_figures,
     stream_figures_from_plan,
     stream_sends,
 )
-from .capacity import CapacityModel, ConstantCapacity, MarkovCapacity, TraceCapacity
-from .link import CongestedLink
-from .loss import GilbertElliott
-from .mahimahi import TraceFormatError, read_mahimahi, write_example_traces, write_mahimahi
-from .presets import CELLULAR, PRESETS, WIFI
-from .sharing import CrossTraffic, max_min_level, max_min_shares
-from .spec import LINK_NAMES, LinkSpecError, make_link, network_option, normalise_link_spec
+from offbench.envs.links.capacity import CapacityModel, ConstantCapacity, MarkovCapacity, TraceCapacity
+from offbench.envs.links.link import CongestedLink
+from offbench.envs.links.loss import GilbertElliott
+from offbench.envs.links.mahimahi import TraceFormatError, read_mahimahi, write_example_traces, write_mahimahi
+from offbench.envs.links.presets import CELLULAR, PRESETS, WIFI
+from offbench.envs.links.sharing import CrossTraffic, max_min_level, max_min_shares
+from offbench.envs.links.spec import LINK_NAMES, LinkSpecError, make_link, network_option, normalise_link_spec
 
 __all__ = [
     "make_link",

@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 import torch
 
-from ..network import LOST, Link, LinkPlan
+from offbench.envs.network import LOST, Link, LinkPlan
 
 __all__ = ["StreamFigures", "stream_sends", "stream_figures", "stream_figures_from_plan", "mathis_throughput_mbps"]
 

@@ -23,8 +23,8 @@ from typing import Any
 
 import torch
 
-from .keyed import keyed_normal, keyed_uniform, stream_id
-from .mahimahi import MAHIMAHI_PACKET_BYTES, read_mahimahi
+from offbench.envs.links.keyed import keyed_normal, keyed_uniform, stream_id
+from offbench.envs.links.mahimahi import MAHIMAHI_PACKET_BYTES, read_mahimahi
 
 __all__ = ["CapacityModel", "ConstantCapacity", "MarkovCapacity", "TraceCapacity", "JUMPS"]
 

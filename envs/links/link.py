@@ -27,10 +27,10 @@ from typing import Any
 
 import torch
 
-from ..network import LOST, Link, LinkPlan
-from .capacity import CapacityModel
-from .loss import GilbertElliott
-from .sharing import CrossTraffic
+from offbench.envs.network import LOST, Link, LinkPlan
+from offbench.envs.links.capacity import CapacityModel
+from offbench.envs.links.loss import GilbertElliott
+from offbench.envs.links.sharing import CrossTraffic
 
 __all__ = ["CongestedLink", "ARRIVAL_TOLERANCE", "MAX_HORIZON_FACTOR"]
 

@@ -23,8 +23,8 @@ from typing import Any
 
 import torch
 
-from .chains import two_state_chain
-from .keyed import keyed_uniform, stream_id
+from offbench.envs.links.chains import two_state_chain
+from offbench.envs.links.keyed import keyed_uniform, stream_id
 
 __all__ = ["GilbertElliott"]
 

@@ -22,7 +22,7 @@ import torch
 from offbench.atomic import atomic_write_text
 
 if TYPE_CHECKING:
-    from .capacity import CapacityModel
+    from offbench.envs.links.capacity import CapacityModel
 
 __all__ = [
     "MAHIMAHI_PACKET_BYTES",
@@ -181,7 +181,7 @@ def write_example_traces(out_dir: str | Path, *, seconds: float = 60.0, key: int
     Returns:
         The paths written.
     """
-    from .capacity import MarkovCapacity
+    from offbench.envs.links.capacity import MarkovCapacity
 
     out = Path(out_dir)
     written = []

@@ -25,13 +25,13 @@ from typing import Any
 
 from offbench.options import Option, OptionError, validate_options
 
-from ..network import InstantLink, Link
-from .capacity import JUMPS, CapacityModel, ConstantCapacity, MarkovCapacity, TraceCapacity
-from .link import CongestedLink
-from .loss import GilbertElliott
-from .mahimahi import TraceFormatError, read_mahimahi
-from .presets import PRESETS
-from .sharing import CrossTraffic
+from offbench.envs.network import InstantLink, Link
+from offbench.envs.links.capacity import JUMPS, CapacityModel, ConstantCapacity, MarkovCapacity, TraceCapacity
+from offbench.envs.links.link import CongestedLink
+from offbench.envs.links.loss import GilbertElliott
+from offbench.envs.links.mahimahi import TraceFormatError, read_mahimahi
+from offbench.envs.links.presets import PRESETS
+from offbench.envs.links.sharing import CrossTraffic
 
 __all__ = [
     "LinkSpecError",

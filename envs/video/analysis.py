@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .clips import Clip
-from .detectors import (
+from offbench.envs.video.clips import Clip
+from offbench.envs.video.detectors import (
     DlibCnnCloud,
     DlibHogVoter,
     FaceDetector,
@@ -29,7 +29,7 @@ from .detectors import (
     require_cv2,
     to_working_frame,
 )
-from .frames import box_height_fraction, brightness, sharpness, thumbnail
+from offbench.envs.video.frames import box_height_fraction, brightness, sharpness, thumbnail
 
 __all__ = ["Models", "default_models", "decode_frames", "analyse_clip", "JPEG_QUALITY", "ANALYSIS_VERSION"]
 
@@ -224,7 +224,7 @@ def _cache_path(clip: Clip, cache_dir: str | Path) -> Path:
 
 def write_cache(clip: Clip, models: Models, cache_dir: str | Path, frame: pd.DataFrame) -> Path:
     """Keep a clip's frames table in the build cache (what :func:`analyse_clip_cached` reads)."""
-    from ...atomic import atomic_write
+    from offbench.atomic import atomic_write
 
     described = json.dumps(models.describe(), sort_keys=True)
 

@@ -28,10 +28,10 @@ import numpy as np
 import pandas as pd
 import torch
 
-from ..traces import TraceBank
-from .calibration import ScoreCalibration
-from .frames import THUMBNAIL_SHAPE, frame_difference
-from .labels import CLASS_NAMES, NUM_CLASSES, count_class
+from offbench.envs.traces import TraceBank
+from offbench.envs.video.calibration import ScoreCalibration
+from offbench.envs.video.frames import THUMBNAIL_SHAPE, frame_difference
+from offbench.envs.video.labels import CLASS_NAMES, NUM_CLASSES, count_class
 
 __all__ = [
     "FEATURE_NAMES",

@@ -22,15 +22,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .clips import DEFAULT_CLIPS, Clip, ClipNotFound, resolve_clip
+from offbench.envs.video.clips import DEFAULT_CLIPS, Clip, ClipNotFound, resolve_clip
 
 # The CLI builds its parser with register_cli on every command; numpy, pandas and torch are
 # imported only when a build runs.
 if TYPE_CHECKING:
     import pandas as pd
 
-    from ..traces import TraceBank
-    from .bank import SplitLayout, TraceCutting
+    from offbench.envs.traces import TraceBank
+    from offbench.envs.video.bank import SplitLayout, TraceCutting
 
 __all__ = ["VideoBuildError", "BuildReport", "build_video_bank", "register_cli", "LABEL_METHOD"]
 
@@ -156,9 +156,9 @@ def build_video_bank(
     """
     import pandas as pd
 
-    from ...atomic import atomic_write_text
-    from .bank import assemble_bank
-    from .labels import ground_truth, read_labels
+    from offbench.atomic import atomic_write_text
+    from offbench.envs.video.bank import assemble_bank
+    from offbench.envs.video.labels import ground_truth, read_labels
 
     started = time.perf_counter()
     say = progress or (lambda text: None)
@@ -178,8 +178,8 @@ def build_video_bank(
         except ValueError as exc:
             raise VideoBuildError(str(exc)) from None
     try:
-        from .analysis import analyse_clip_cached, default_models
-        from .detectors import VideoExtraMissing
+        from offbench.envs.video.analysis import analyse_clip_cached, default_models
+        from offbench.envs.video.detectors import VideoExtraMissing
 
         models = models or default_models()
     except ImportError as exc:
@@ -245,7 +245,7 @@ def build_video_bank(
     if review_dir is not None:
         unchecked = frames[disputed_mask & (frames["label_source"] == "majority")]
         if len(unchecked):
-            from .review import write_review_sheets
+            from offbench.envs.video.review import write_review_sheets
 
             sheets = write_review_sheets(unchecked, clips, review_dir, models.voter_names)
             listing = unchecked[["clip", "frame", *voter_columns, "label"]].to_csv(index=False)
@@ -255,13 +255,13 @@ def build_video_bank(
 
 
 def _offbench_version() -> str:
-    from ... import __version__
+    from offbench import __version__
 
     return __version__
 
 
 def _jpeg_quality() -> int:
-    from .analysis import JPEG_QUALITY
+    from offbench.envs.video.analysis import JPEG_QUALITY
 
     return JPEG_QUALITY
 
@@ -299,7 +299,7 @@ def _clip_weights(text: str | None) -> dict[str, float] | None:
 
 
 def _cmd_build_video(args: Any) -> int:
-    from .bank import SplitLayout, TraceCutting
+    from offbench.envs.video.bank import SplitLayout, TraceCutting
 
     try:
         layout = SplitLayout(block=args.block, guard=args.guard)

@@ -101,7 +101,7 @@ def _sha256(path: Path) -> str:
 def to_working_frame(frame_bgr: np.ndarray) -> np.ndarray:
     """The clip frame scaled to :data:`WORKING_HEIGHT` rows (area interpolation when shrinking)."""
     cv2 = require_cv2()
-    from .frames import working_size
+    from offbench.envs.video.frames import working_size
 
     height, width = frame_bgr.shape[:2]
     rows, cols = working_size(height, width, WORKING_HEIGHT)

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ...atomic import atomic_write_bytes
-from .analysis import decode_frames
-from .clips import Clip
-from .detectors import require_cv2, to_working_frame
+from offbench.atomic import atomic_write_bytes
+from offbench.envs.video.analysis import decode_frames
+from offbench.envs.video.clips import Clip
+from offbench.envs.video.detectors import require_cv2, to_working_frame
 
 __all__ = ["write_review_sheets", "MODEL_COLOURS"]
 

@@ -16,13 +16,13 @@ from pathlib import Path
 from typing import Any
 
 
-from ...options import Option, validate_options
-from ...registry import EnvEntry
-from ..links import make_link, network_option
-from ..offload import DEFAULT_BUDGET_FRACS, OffloadEnv
-from ..rewards import LOSSES, REWARD_PRESETS, reward_preset
-from ..traces import SPLIT_PLACEHOLDER, TraceBank, check_trace_path, load_split_traces
-from .bank import select_traces, split_rows
+from offbench.options import Option, validate_options
+from offbench.registry import EnvEntry
+from offbench.envs.links import make_link, network_option
+from offbench.envs.offload import DEFAULT_BUDGET_FRACS, OffloadEnv
+from offbench.envs.rewards import LOSSES, REWARD_PRESETS, reward_preset
+from offbench.envs.traces import SPLIT_PLACEHOLDER, TraceBank, check_trace_path, load_split_traces
+from offbench.envs.video.bank import select_traces, split_rows
 
 __all__ = ["make_video", "load_bank", "default_bank_path", "VIDEO_OPTIONS", "VIDEO_V0", "ENV_ID"]
 

@@ -14,10 +14,10 @@ action mask: ``info["action_mask"]`` (int8, for ``action_space.sample(mask=...)`
 
 from __future__ import annotations
 
-from .core import DEFAULT_SPLIT, IncompatibleEnvError
-from .env import OffloadGymEnv
-from .registration import NAMESPACE, gym_id, register_envs
-from .vector import OffloadVectorEnv
+from offbench.gym.core import DEFAULT_SPLIT, IncompatibleEnvError
+from offbench.gym.env import OffloadGymEnv
+from offbench.gym.registration import NAMESPACE, gym_id, register_envs
+from offbench.gym.vector import OffloadVectorEnv
 
 __all__ = [
     "OffloadGymEnv",

@@ -16,9 +16,9 @@ import numpy as np
 import torch
 from torchrl.envs import EnvBase
 
-from .. import make_env
-from ..options import OptionError, validate_options
-from ..registry import env_registry
+from offbench import make_env
+from offbench.options import OptionError, validate_options
+from offbench.registry import env_registry
 
 __all__ = [
     "DEFAULT_SPLIT",

@@ -16,8 +16,8 @@ import torch
 from gymnasium.error import ResetNeeded
 from tensordict import TensorDictBase
 
-from .convert import action_mask, action_space, info_keys, observation_space, single_info, to_numpy
-from .core import DEFAULT_SPLIT, CoreSeeding, check_render_mode, make_core
+from offbench.gym.convert import action_mask, action_space, info_keys, observation_space, single_info, to_numpy
+from offbench.gym.core import DEFAULT_SPLIT, CoreSeeding, check_render_mode, make_core
 
 __all__ = ["OffloadGymEnv"]
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import gymnasium
 
-from ..registry import env_registry
+from offbench.registry import env_registry
 
 __all__ = ["NAMESPACE", "ENTRY_POINT", "VECTOR_ENTRY_POINT", "gym_id", "register_envs"]
 

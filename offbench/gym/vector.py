@@ -34,8 +34,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from tensordict import TensorDictBase
 
-from .convert import action_mask, action_space, batch_info, info_keys, observation_space, to_numpy
-from .core import DEFAULT_SPLIT, CoreSeeding, check_render_mode, make_core
+from offbench.gym.convert import action_mask, action_space, batch_info, info_keys, observation_space, to_numpy
+from offbench.gym.core import DEFAULT_SPLIT, CoreSeeding, check_render_mode, make_core
 
 __all__ = ["OffloadVectorEnv", "parse_autoreset_mode"]
 

@@ -22,7 +22,7 @@ Every file is written atomically.
 
 from __future__ import annotations
 
-from .loading import REQUIRED_COLUMNS, ReportError
-from .writer import REPORT_FILES, write_report
+from offbench.report.loading import REQUIRED_COLUMNS, ReportError
+from offbench.report.writer import REPORT_FILES, write_report
 
 __all__ = ["write_report", "ReportError", "REQUIRED_COLUMNS", "REPORT_FILES"]

@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .. import stats
-from ..results import Results
-from ..scores import (
+from offbench import stats
+from offbench.results import Results
+from offbench.scores import (
     BLOCK_KEYS,
     REFERENCE_ALGOS,
     add_normalized_score,
@@ -30,9 +30,9 @@ from ..scores import (
     summary_table,
     with_block_columns,
 )
-from .curves import learning_curves
-from .links import LinkSummary, capacity_of, link_summary, link_varies
-from .loading import ReportError
+from offbench.report.curves import learning_curves
+from offbench.report.links import LinkSummary, capacity_of, link_summary, link_varies
+from offbench.report.loading import ReportError
 
 __all__ = ["CONFIDENCE", "Figure", "BlockResult", "CapacitySweep", "Analysis", "analyse", "int_seed"]
 
@@ -152,7 +152,7 @@ def _slug(env_id: str, env_config: str, protocol: str, protocol_needed: bool) ->
 
 def _block_order(keys: list[tuple[str, str, str]]) -> list[tuple[str, str, str]]:
     """The default benchmark's envs first, in their order, then the rest sorted."""
-    from ..grid import DEFAULT_ENVS
+    from offbench.grid import DEFAULT_ENVS
 
     rank = {env: i for i, env in enumerate(DEFAULT_ENVS)}
     return sorted(keys, key=lambda k: (rank.get(k[0], len(rank)), k))

@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ..results import versions
-from .analysis import CONFIDENCE, Analysis, BlockResult, CapacitySweep
-from .render import Block, Table
+from offbench.results import versions
+from offbench.report.analysis import CONFIDENCE, Analysis, BlockResult, CapacitySweep
+from offbench.report.render import Block, Table
 
 __all__ = ["document", "NOTHING_LEFT_OUT"]
 
@@ -236,7 +236,7 @@ def _distinct(values: list[Any]) -> str:
 
 
 def _protocol_lines(analysis: Analysis) -> list[str]:
-    from ..evaluation import EvalProtocol
+    from offbench.evaluation import EvalProtocol
 
     paper = EvalProtocol().to_dict()
     lines = []

@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .. import stats
-from .analysis import CONFIDENCE, BlockResult, CapacitySweep, Figure, int_seed
-from .loading import ReportError
+from offbench import stats
+from offbench.report.analysis import CONFIDENCE, BlockResult, CapacitySweep, Figure, int_seed
+from offbench.report.loading import ReportError
 
 __all__ = ["DPI", "plotting", "Plots", "block_figures", "pareto_front"]
 

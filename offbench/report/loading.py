@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..results import RUN_FILE, EPISODES_FILE, Results, ResultsError, load_results
+from offbench.results import RUN_FILE, EPISODES_FILE, Results, ResultsError, load_results
 
 __all__ = ["ReportError", "REQUIRED_COLUMNS", "load", "check_out_dir"]
 

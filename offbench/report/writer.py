@@ -5,13 +5,13 @@ from __future__ import annotations
 import shlex
 from pathlib import Path
 
-from .. import stats
-from ..atomic import atomic_write_bytes, atomic_write_text
-from .analysis import analyse
-from .document import document
-from .figures import Plots, block_figures, plotting
-from .loading import check_out_dir, load
-from .render import to_html, to_markdown
+from offbench import stats
+from offbench.atomic import atomic_write_bytes, atomic_write_text
+from offbench.report.analysis import analyse
+from offbench.report.document import document
+from offbench.report.figures import Plots, block_figures, plotting
+from offbench.report.loading import check_out_dir, load
+from offbench.report.render import to_html, to_markdown
 
 __all__ = ["REPORT_FILES", "write_report"]
 
