@@ -15,20 +15,10 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import os
 import tempfile
-import time
-from collections.abc import Callable
 from pathlib import Path
 
-
-def _best_of(fn: Callable[[], object], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        tic = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - tic)
-    return min(times)
+from timing import best_of, load_average
 
 
 def run(repeats: int) -> None:
@@ -42,20 +32,20 @@ def run(repeats: int) -> None:
     )
     from offbench.envs.traces import TraceBank
 
-    print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(f"before: {load_average()}")
     cfg = FaceDataConfig()
     data = generate_face_embeddings(cfg)
     robot = RobotModel.from_config(data, cfg)
-    seconds = _best_of(lambda: generate_face_embeddings(cfg), repeats)
+    seconds = best_of(lambda: generate_face_embeddings(cfg), repeats)
     print(f"generate_face_embeddings (576 images): {seconds:.3f} s")
-    seconds = _best_of(lambda: RobotModel.from_config(data, cfg), repeats)
+    seconds = best_of(lambda: RobotModel.from_config(data, cfg), repeats)
     print(f"RobotModel fit (220 images): {seconds:.3f} s")
-    print(f"CloudSVM fit (288 images): {_best_of(lambda: CloudSVM(data), repeats):.3f} s")
+    print(f"CloudSVM fit (288 images): {best_of(lambda: CloudSVM(data), repeats):.3f} s")
 
     def train_bank() -> TraceBank:
         return generate_face_traces(data, robot, split="train", num_traces=2000, seed=0)
 
-    print(f"generate_face_traces, 2,000 x 80 steps: {_best_of(train_bank, repeats):.3f} s")
+    print(f"generate_face_traces, 2,000 x 80 steps: {best_of(train_bank, repeats):.3f} s")
 
     bank = train_bank()
     tensors = [bank.label, bank.robot_pred, bank.robot_conf, bank.cloud_pred, bank.cloud_conf,
@@ -69,17 +59,17 @@ def run(repeats: int) -> None:
         return h.hexdigest()
 
     print(f"TraceBank.digest, 2,000-trace bank ({size / 1e6:.0f} MB): "
-          f"{_best_of(bank.digest, repeats):.3f} s (bare SHA-256 of the same bytes: "
-          f"{_best_of(bare_sha256, repeats):.3f} s)")
+          f"{best_of(bank.digest, repeats):.3f} s (bare SHA-256 of the same bytes: "
+          f"{best_of(bare_sha256, repeats):.3f} s)")
 
     test = generate_face_traces(data, robot, split="test", num_traces=100, seed=0)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "faces_test.parquet"
-        seconds = _best_of(lambda: test.to_parquet(path), repeats)
+        seconds = best_of(lambda: test.to_parquet(path), repeats)
         print(f"TraceBank.to_parquet, 100 x 80 steps: {seconds:.3f} s")
         print(f"TraceBank.from_parquet, 100 x 80 steps: "
-              f"{_best_of(lambda: TraceBank.from_parquet(path), repeats):.3f} s")
-    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+              f"{best_of(lambda: TraceBank.from_parquet(path), repeats):.3f} s")
+    print(f"after: {load_average()}")
 
 
 

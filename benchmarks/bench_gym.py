@@ -19,13 +19,12 @@ after, as the figures move with it.
 from __future__ import annotations
 
 import argparse
-import os
-import time
 from collections.abc import Callable
 
 import gymnasium
 import numpy as np
 import torch
+from timing import best_of, load_average
 
 import offbench
 import offbench.gym  # noqa: F401  (registers offbench/<id>)
@@ -33,14 +32,9 @@ from offbench.baselines.heuristics import RandomPolicy
 from offbench.threads import torch_threads
 
 
-def best_rate(run: Callable[[], int], repeats: int) -> float:
-    """Best steps/s over ``repeats`` runs of ``run`` (which returns the env steps it took)."""
-    rates = []
-    for _ in range(repeats):
-        tic = time.perf_counter()
-        steps = run()
-        rates.append(steps / (time.perf_counter() - tic))
-    return max(rates)
+def best_rate(run: Callable[[], int], steps: int, repeats: int) -> float:
+    """Best env steps/s over ``repeats`` runs of ``run``, each of which takes ``steps`` env steps."""
+    return steps / best_of(run, repeats)
 
 
 def single_gym(env_id: str, steps: int) -> Callable[[], int]:
@@ -111,23 +105,24 @@ def main() -> None:
 
     with torch_threads() as threads:
         print(f"torch {torch.__version__}, gymnasium {gymnasium.__version__}, {threads} torch thread(s), "
-              f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
+              f"{load_average()}")
+        single, batched = args.single_steps, args.steps * args.num_envs
         rows = [
             ("Gymnasium env (gymnasium.make), masked random", 1,
-             best_rate(single_gym(args.env, args.single_steps), args.repeats)),
+             best_rate(single_gym(args.env, args.single_steps), single, args.repeats)),
             ("TorchRL env, env.rollout, random policy", 1,
-             best_rate(torchrl_rollout(args.env, 1, args.single_steps), args.repeats)),
+             best_rate(torchrl_rollout(args.env, 1, args.single_steps), single, args.repeats)),
             ("Gymnasium vector env (gymnasium.make_vec), masked random", args.num_envs,
-             best_rate(vector_gym(args.env, args.num_envs, args.steps), args.repeats)),
+             best_rate(vector_gym(args.env, args.num_envs, args.steps), batched, args.repeats)),
             ("TorchRL env, env.rollout, random policy", args.num_envs,
-             best_rate(torchrl_rollout(args.env, args.num_envs, args.steps), args.repeats)),
+             best_rate(torchrl_rollout(args.env, args.num_envs, args.steps), batched, args.repeats)),
             ("TorchRL env, step_and_maybe_reset loop, random policy", args.num_envs,
-             best_rate(torchrl_loop(args.env, args.num_envs, args.steps), args.repeats)),
+             best_rate(torchrl_loop(args.env, args.num_envs, args.steps), batched, args.repeats)),
         ]
         print(f"{args.env}, best of {args.repeats}, resets included:")
         for what, num_envs, rate in rows:
             print(f"  {what}, num_envs={num_envs}: {rate:,.0f} steps/s")
-        print(f"load average after: {os.getloadavg()[0]:.2f}")
+        print(f"after: {load_average()}")
 
 
 if __name__ == "__main__":

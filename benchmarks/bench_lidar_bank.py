@@ -24,6 +24,8 @@ import sys
 import tempfile
 import time
 
+from timing import load_average
+
 _CACHED = """
 import time
 tic = time.perf_counter()
@@ -59,7 +61,7 @@ def main() -> None:
 
     cfg = LidarDataConfig()
     drives = cfg.drive_set()
-    print("load average:", " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    print(load_average())
     print(f"cache: {cache}; {sum(drives.drives.values())} drives x {drives.steps} scans")
     cpu0 = cpu_seconds()
     tic = time.perf_counter()
@@ -72,7 +74,7 @@ def main() -> None:
     print(f"cold: {scans_s + models_s:.1f} s wall (simulation and features {scans_s:.1f} s, models and banks "
           f"{models_s:.1f} s); cpu {cpu1[0] - cpu0[0]:.1f} s here + {cpu1[1] - cpu0[1]:.1f} s in workers; "
           f"{len(table):,} scans = {(scans_s) / len(table) * 1e3:.2f} ms/scan wall")
-    print("load average:", " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    print(load_average())
 
     out = subprocess.run([sys.executable, "-c", _CACHED], capture_output=True, text=True, check=True)
     imported, cached, env = (float(x) for x in out.stdout.split())
@@ -80,7 +82,7 @@ def main() -> None:
           f"make_env('Lidar-v0', num_envs=4096) {env:.2f} s")
 
     print(json.dumps(banks.summary["splits"], indent=1))
-    print("load average:", " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    print(load_average())
 
 
 if __name__ == "__main__":

@@ -21,31 +21,17 @@ this script build them). The load average is printed: the machine is shared.
 from __future__ import annotations
 
 import argparse
-import os
-import time
+from functools import partial
 
 import torch
+from timing import best_of, collect_once, load_average
 
 from offbench.threads import torch_threads
-
-
-def load() -> str:
-    return "load average: " + " ".join(f"{x:.2f}" for x in os.getloadavg())
-
-
-def _best_of(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        tic = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - tic)
-    return min(times)
 
 
 def bench_speed(num_envs: int, steps: int, repeats: int) -> None:
     import offbench
     from offbench.baselines.heuristics import RandomPolicy
-    from torchrl.collectors import Collector
 
     rates: dict[str, tuple[float, float]] = {}
     for env_id, options in (("Faces-v0", {}), ("Lidar-v0", {}), ("Lidar-v0 (instant link)", {"network": "instant"}),
@@ -53,19 +39,9 @@ def bench_speed(num_envs: int, steps: int, repeats: int) -> None:
         env = offbench.make_env(env_id.split(" ")[0], num_envs=num_envs, seed=0, split="train", **options)
         policy = RandomPolicy(env, seed=0)
         env.rollout(env.horizon, policy, break_when_any_done=False)  # warm-up
-        rollout = steps * num_envs / _best_of(lambda: env.rollout(steps, policy, break_when_any_done=False), repeats)
+        rollout = steps * num_envs / best_of(partial(env.rollout, steps, policy, break_when_any_done=False), repeats)
         frames = num_envs * steps
-
-        def collect() -> None:
-            collector = Collector(
-                env, policy, frames_per_batch=frames, total_frames=frames,
-                auto_register_policy_transforms=False, trust_policy=True,
-                policy_device="cpu", env_device="cpu", storing_device="cpu",
-            )
-            next(iter(collector))
-            collector.shutdown()
-
-        collected = frames / _best_of(collect, repeats)
+        collected = frames / best_of(partial(collect_once, env, policy, frames), repeats)
         rates[env_id] = (rollout, collected)
         print(f"{env_id}: random policy, num_envs={num_envs}, {steps} steps (resets included): "
               f"env.rollout {rollout:,.0f} steps/s, Collector {collected:,.0f} steps/s")
@@ -73,7 +49,7 @@ def bench_speed(num_envs: int, steps: int, repeats: int) -> None:
     for env_id, (rollout, collected) in rates.items():
         if env_id != "Faces-v0":
             print(f"{env_id} / Faces-v0: rollout {rollout / faces[0]:.2f}, Collector {collected / faces[1]:.2f} (target >= 0.5)")
-    print(load())
+    print(load_average())
 
 
 def bench_calibration() -> None:
@@ -113,27 +89,29 @@ def bench_calibration() -> None:
         print(f"{env_id}, stream through the env: {hz.mean():.2f} +- {hz.std():.2f} Hz received, "
               f"{wire.mean():.2f} +- {wire.std():.2f} Mbit/s on the wire")
     print("target (Lidar-v0, the paper's WiFi measurement): 3.9 +- 0.3 Hz, 16.4 +- 1.0 Mbit/s")
-    print(load())
+    print(load_average())
 
 
 def bench_oracle(repeats: int) -> None:
     import offbench
-    from offbench.baselines.oracle import OraclePolicy
-    from offbench.evaluation import EvalProtocol, evaluate_policy
+    from offbench.evaluation import EvalProtocol
 
     protocol = EvalProtocol()
     for env_id in ("Lidar-v0", "Lidar-Shared-v0"):
         env = offbench.make_env(env_id, num_envs=protocol.episodes_per_trial, split="test", privileged=True)
-        result = {}
-
-        def run() -> None:
-            result["table"] = evaluate_policy(env, OraclePolicy(env), protocol)
-
-        seconds = _best_of(run, repeats)
-        table = result["table"]
+        tables = []
+        seconds = best_of(partial(_evaluate_oracle, env, protocol, tables), repeats)
+        table = tables[-1]
         print(f"{env_id}: oracle on {len(table)} episodes (T={env.horizon}) through the collector: {seconds:.2f} s "
               f"(target <= 30 s); mean return {table['return'].mean():.1f}, cloud queries {table['cloud_queries'].mean():.2f}")
-    print(load())
+    print(load_average())
+
+
+def _evaluate_oracle(env, protocol, tables: list) -> None:
+    from offbench.baselines.oracle import OraclePolicy
+    from offbench.evaluation import evaluate_policy
+
+    tables.append(evaluate_policy(env, OraclePolicy(env), protocol))
 
 
 def main() -> None:
@@ -143,7 +121,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=240)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
-    print(load())
+    print(load_average())
     with torch_threads():  # as every offbench cell runs
         if args.only in (None, "speed"):
             bench_speed(args.num_envs, args.steps, args.repeats)

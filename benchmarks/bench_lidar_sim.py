@@ -13,24 +13,16 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import time
 
 import numpy as np
 import torch
+from timing import load_average, timed
 
 from offbench.envs.lidar.features import FeatureSpec, cloud_features, path_descriptor, robot_features, scan_change
 from offbench.envs.lidar.render import drive_obstacles, scan_seed
 from offbench.envs.lidar.scanner import ScannerSpec, cast_scans
 from offbench.envs.lidar.world import WorldConfig, simulate_drive
 from offbench.threads import torch_threads
-
-
-def timed(fn):
-    """``(result, wall seconds, cpu seconds)`` of one call."""
-    wall, cpu = time.perf_counter(), time.process_time()
-    out = fn()
-    return out, time.perf_counter() - wall, time.process_time() - cpu
 
 
 def numpy_reference_caster(spec: ScannerSpec, boxes: np.ndarray, cyls: np.ndarray) -> np.ndarray:
@@ -93,7 +85,7 @@ def main() -> None:
     parser.add_argument("--reference-scans", type=int, default=4, help="scans the numpy reference casts")
     parser.add_argument("--seed", type=int, default=3)
     args = parser.parse_args()
-    print("load average:", " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    print(load_average())
     spec, fs, world = ScannerSpec(), FeatureSpec(), WorldConfig()
     with torch_threads(1):
         drive, wall, cpu = timed(lambda: simulate_drive(world, args.steps, args.seed))
@@ -138,7 +130,7 @@ def main() -> None:
               f"largest range difference to the torch caster {np.abs(ref - tor)[both].max() * 1e3:.1f} mm, "
               f"{int(at_cutoff.sum())} of {ref.size:,} lasers differ in returning at all"
               + (f" (at {np.maximum(ref, tor)[at_cutoff].min():.2f} m and beyond)" if at_cutoff.any() else ""))
-    print("load average:", " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    print(load_average())
 
 
 def _to_sensor(rows: np.ndarray, pose: np.ndarray, yaw_column: int | None) -> np.ndarray:

@@ -15,10 +15,10 @@
 from __future__ import annotations
 
 import argparse
-import os
-import time
+from functools import partial
 
 import torch
+from timing import best_of, load_average
 
 from offbench.envs.links import make_link, mathis_throughput_mbps, stream_figures
 from offbench.envs.network import InstantLink
@@ -32,11 +32,6 @@ MODELS = {
     "constant 20 Mbit/s": "constant",
     "shared (defaults)": "shared",
 }
-
-
-def _load() -> str:
-    one, five, fifteen = os.getloadavg()
-    return f"load average {one:.2f}, {five:.2f}, {fifteen:.2f} on {os.cpu_count()} cores"
 
 
 def bench_stream(episodes: int, seconds: float) -> None:
@@ -69,26 +64,24 @@ def bench_loss(episodes: int, steps: int) -> None:
 
 
 def _best_ms(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        tic = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - tic)
-    return best * 1e3
+    return best_of(fn, repeats) * 1e3
+
+
+def _reference(episodes: int) -> torch.Tensor:
+    return torch.rand(episodes, 160, dtype=torch.float64).exp()
 
 
 def bench_speed(repeats: int) -> None:
     for episodes in (2000, 4096):
         keys = torch.arange(episodes, dtype=torch.int64)
         payload = torch.full((episodes, 80), SCAN_BYTES, dtype=torch.float64)
-        instant = _best_ms(lambda: InstantLink(0.1).plan(keys, payload), repeats)
+        instant = _best_ms(partial(InstantLink(0.1).plan, keys, payload), repeats)
         # A reference of pure tensor work of the same size, to compare runs on a loaded machine.
-        reference = _best_ms(lambda: torch.rand(episodes, 160, dtype=torch.float64).exp(), repeats)
+        reference = _best_ms(partial(_reference, episodes), repeats)
         print(f"plan of {episodes} episodes x 80 steps: (torch.rand + exp of [{episodes}, 160]: {reference:.2f} ms), "
               f"instant {instant:.2f} ms", end="")
         for spec in ("constant", "markov", "wifi", "cellular"):
-            link = make_link(spec)
-            print(f", {spec} {_best_ms(lambda: link.plan(keys, payload), repeats):.1f} ms", end="")
+            print(f", {spec} {_best_ms(partial(make_link(spec).plan, keys, payload), repeats):.1f} ms", end="")
         print()
 
 
@@ -99,7 +92,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=60.0, help="length of each stream episode")
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    print(_load())
+    print(load_average())
     with torch_threads():
         if args.only in (None, "stream"):
             bench_stream(args.episodes, args.seconds)
@@ -107,7 +100,7 @@ def main() -> None:
             bench_loss(args.episodes, 1000)
         if args.only in (None, "speed"):
             bench_speed(args.repeats)
-    print(_load())
+    print(load_average())
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@
 
 1. Faces env steps per second with a random policy at ``num_envs`` 4096, through TorchRL (target
    >= 1,000,000; the published env does about 21,800 stepping only, 3,300 with resets), with the
-   paper's instant link and with a delayed link (delays of 1-5 steps, 2% losses).
+   paper's instant link and with a delayed link (delays of 1-5 steps, 2% losses; links.py).
 2. The exact oracle on the whole evaluation protocol (2,000 episodes, T = 80; target <= 10 s), both
    as the bare dynamic program and as a policy through the collector; and with the delayed link
    (target <= 30 s).
@@ -20,71 +20,42 @@ import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
+from functools import partial
 
 import torch
-
-# The delayed link of the benchmarks is the tests' random link (tests/toy_links.py).
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-
-
-def delayed_link():
-    """The benchmarks' congested link: delays uniform in 1-5 steps, 2% losses (timeout 5 steps)."""
-    from toy_links import RandomLink
-
-    return RandomLink(low=1, high=5, p_loss=0.02, timeout=5)
-
-
-def _best_of(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        tic = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - tic)
-    return min(times)
+from links import DelayedLink
+from timing import best_of, collect_once
 
 
 def bench_env(num_envs: int, steps: int, repeats: int, delayed: bool = True) -> None:
     import offbench
     from offbench.baselines.heuristics import RandomPolicy
     from offbench.envs.offload import OffloadEnv
-    from torchrl.collectors import Collector
 
     cases = []
     for env_id in ("Faces-v0", "Faces-Staged-v0"):
         env = offbench.make_env(env_id, num_envs=num_envs, seed=0, split="train")
         cases.append((env_id, env))
         if delayed:
-            link = delayed_link()
+            link = DelayedLink()
             slow = OffloadEnv(env.bank, num_envs=num_envs, protocol=env.protocol, link=link, seed=0)
-            cases.append((f"{env_id} + {link.name} link (delays 1-5, 2% lost)", slow))
+            cases.append((f"{env_id} + {link.label()}", slow))
     for env_id, env in cases:
         policy = RandomPolicy(env, seed=0)
         env.rollout(env.horizon, policy, break_when_any_done=False)  # warm-up
-        seconds = _best_of(lambda: env.rollout(steps, policy, break_when_any_done=False), repeats)
+        seconds = best_of(partial(env.rollout, steps, policy, break_when_any_done=False), repeats)
         print(f"{env_id}: env.rollout, random policy, num_envs={num_envs}: "
               f"{steps * num_envs / seconds:,.0f} steps/s (resets included: {steps // env.horizon}+ per env)")
         frames = num_envs * steps
-
-        def collect() -> None:
-            collector = Collector(
-                env, policy, frames_per_batch=frames, total_frames=frames,
-                auto_register_policy_transforms=False, trust_policy=True,
-                policy_device="cpu", env_device="cpu", storing_device="cpu",
-            )
-            next(iter(collector))
-            collector.shutdown()
-
-        seconds = _best_of(collect, repeats)
+        seconds = best_of(partial(collect_once, env, policy, frames), repeats)
         print(f"{env_id}: Collector, random policy, num_envs={num_envs}: {frames / seconds:,.0f} steps/s")
 
 
 def bench_oracle(repeats: int) -> None:
     import offbench
-    from offbench.baselines.oracle import OraclePolicy
     from offbench.baselines.oracle_dp import solve_oracle
     from offbench.envs.offload import OffloadEnv
-    from offbench.evaluation import EvalProtocol, derive_seed, evaluate_policy
+    from offbench.evaluation import EvalProtocol, derive_seed
 
     protocol = EvalProtocol()
     for env_id in ("Faces-v0", "Faces-Staged-v0"):
@@ -92,39 +63,36 @@ def bench_oracle(repeats: int) -> None:
         rows, _, budgets = protocol.trial_schedule(env.horizon)
         rows, budgets = rows.repeat(protocol.trials), budgets.repeat(protocol.trials)
         bank = env.bank
-
-        def solve() -> None:
-            solve_oracle(
-                bank.label[rows], bank.robot_pred[rows], bank.robot_conf[rows],
-                bank.cloud_pred[rows], bank.cloud_conf[rows], budgets,
-                reward=env.reward_model, num_classes=bank.num_classes, protocol=env.protocol,
-            )
-
-        seconds = _best_of(solve, repeats)
+        solve = partial(
+            solve_oracle, bank.label[rows], bank.robot_pred[rows], bank.robot_conf[rows], bank.cloud_pred[rows],
+            bank.cloud_conf[rows], budgets, reward=env.reward_model, num_classes=bank.num_classes,
+            protocol=env.protocol,
+        )
+        seconds = best_of(solve, repeats)
         print(f"{env_id}: solve_oracle on {rows.numel()} episodes (T={env.horizon}): {seconds:.2f} s")
-        seconds = _best_of(lambda: evaluate_policy(env, OraclePolicy(env), protocol), repeats)
+        seconds = best_of(partial(evaluate_oracle, env, protocol), repeats)
         print(f"{env_id}: oracle policy through the collector, {rows.numel()} episodes: {seconds:.2f} s")
 
         # The delayed link, with one link per (trace, trial) as an evaluation draws them.
-        link = delayed_link()
+        link = DelayedLink()
         trials = torch.arange(protocol.trials).repeat_interleave(protocol.episodes_per_trial)
         keys = torch.tensor([derive_seed("link", int(bank.trace_ids[r]), int(k)) for r, k in zip(rows, trials)])
         plan = link.plan(keys, torch.zeros(rows.numel(), env.horizon, dtype=torch.float64))
-
-        def solve_delayed() -> None:
-            solve_oracle(
-                bank.label[rows], bank.robot_pred[rows], bank.robot_conf[rows],
-                bank.cloud_pred[rows], bank.cloud_conf[rows], budgets,
-                reward=env.reward_model, num_classes=bank.num_classes, protocol=env.protocol, link=plan,
-            )
-
-        seconds = _best_of(solve_delayed, repeats)
-        print(f"{env_id} + {link.name} link (delays 1-5, 2% lost): solve_oracle on {rows.numel()} episodes, "
+        seconds = best_of(partial(solve, link=plan), repeats)
+        print(f"{env_id} + {link.label()}: solve_oracle on {rows.numel()} episodes, "
               f"one link per trace and trial: {seconds:.2f} s (target <= 30 s)")
         slow = OffloadEnv(bank, num_envs=protocol.episodes_per_trial, protocol=env.protocol, link=link, privileged=True)
-        seconds = _best_of(lambda: evaluate_policy(slow, OraclePolicy(slow), protocol), repeats)
-        print(f"{env_id} + {link.name} link: oracle policy through the collector, {rows.numel()} episodes "
+        seconds = best_of(partial(evaluate_oracle, slow, protocol), repeats)
+        print(f"{env_id} + {link.label()}: oracle policy through the collector, {rows.numel()} episodes "
               f"(one link per trace): {seconds:.2f} s")
+
+
+def evaluate_oracle(env, protocol) -> None:
+    """The oracle policy on ``env`` through the evaluation protocol (a new policy each time)."""
+    from offbench.baselines.oracle import OraclePolicy
+    from offbench.evaluation import evaluate_policy
+
+    evaluate_policy(env, OraclePolicy(env), protocol)
 
 
 def bench_cli() -> None:

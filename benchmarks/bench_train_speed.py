@@ -31,16 +31,13 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from timing import load_average
+
 DEFAULT_ENVS = ("Faces-v0", "Faces-Staged-v0")
 REPO = Path(__file__).resolve().parents[1]
 #: Where each subpackage of ``offbench`` lives in the repository (pyproject.toml's package-dir).
 PACKAGE_DIRS = {"offbench": "offbench", "envs": "offbench/envs", "algorithms": "offbench/algorithms",
                 "baselines": "offbench/baselines"}
-
-
-def load_average() -> str:
-    """The 1, 5 and 15 minute load averages, as ``uptime`` prints them."""
-    return ", ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def measure_here(algo: str, env_id: str, frames: int, seed: int) -> dict[str, float]:
@@ -142,7 +139,7 @@ def main() -> None:
     algos = args.algos.split(",") if args.algos else learners()
     envs = args.envs.split(",")
     print(f"command: {' '.join(['python', *sys.argv])}")
-    print(f"load average before: {load_average()}", flush=True)
+    print(f"before: {load_average()}", flush=True)
     figures: dict[str, dict[str, dict[str, float]]] = {}
     with tempfile.TemporaryDirectory(prefix="bench-train-baseline-") as root:
         package = baseline_package(args.baseline, Path(root)) if args.baseline else None
@@ -158,7 +155,7 @@ def main() -> None:
                     print(f"{label:>6} {algo} {env_id}: {result['frames_per_s']:,.0f} frames/s, "
                           f"{result['frames_per_cpu_s']:,.0f} per CPU s ({result['frames']:,} frames in "
                           f"{result['seconds']:.1f} s, load {result['load']:.2f})", flush=True)
-    print(f"load average after: {load_average()}")
+    print(f"after: {load_average()}")
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
 

@@ -29,6 +29,9 @@ import sys
 import tempfile
 import time
 
+from timing import load_average
+
+
 def train_function(algo: str) -> str:
     """The name of ``algo``'s training function (its registry entry's ``train``): the frame whose
     samples make up "the training loop"; the whole cell for an entry that does not train."""
@@ -36,10 +39,6 @@ def train_function(algo: str) -> str:
 
     train = getattr(algo_registry.get(algo), "train", None)
     return getattr(train, "__name__", None) or "_run_cell"
-
-
-def load_average() -> str:
-    return ", ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def make_cell(algo: str, env: str, frames: int, options: list[str]):
@@ -112,7 +111,7 @@ def main() -> None:
     if args.child:
         train(args.algo, args.env, args.frames, args.option, args.child)
         return
-    print(f"load average before: {load_average()}")
+    print(f"before: {load_average()}")
     with tempfile.TemporaryDirectory(prefix="profile-train-") as out:
         if args.cprofile:
             from offbench.pipeline import run_cell
@@ -124,7 +123,7 @@ def main() -> None:
             profiler.disable()
             if outcome.status != "ok":
                 raise SystemExit(outcome.error)
-            print(f"load average after: {load_average()}")
+            print(f"after: {load_average()}")
             pstats.Stats(profiler).strip_dirs().sort_stats(args.sort).print_stats(args.top)
             return
         spy = shutil.which("py-spy")
@@ -137,7 +136,7 @@ def main() -> None:
             child += ["--option", item]
         subprocess.run([spy, "record", "--rate", str(args.rate), "--format", "raw", "--output", raw, "--", *child],
                        check=True, stdout=subprocess.DEVNULL)
-        print(f"load average after: {load_average()}")
+        print(f"after: {load_average()}")
         within = train_function(args.algo)
         print(summarize(raw, within, args.top))
 

@@ -31,7 +31,7 @@ import statistics
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -375,7 +375,7 @@ def update_baseline(runs: Sequence[Run], baseline: Baseline, *, partial: bool = 
         group_runs = [r for r in runs if any(m.group == group for m in r.measurements.values())]
         one_minute = loads.get(group, [])
         group_info[group] = {
-            "updated": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "updated": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
             "runs": len(group_runs),
             "run_times": sorted({r.when for r in group_runs if r.when}),
             "commits": sorted({r.commit for r in group_runs if r.commit}),

@@ -36,7 +36,7 @@ from offbench.evaluation import EvalProtocol, link_keys
 from offbench.registry import algo_registry, env_registry
 from offbench.results import load_episodes
 
-from .measure import time_against_reference, record
+from .measure import record, time_against_reference
 from .metrics import Measurement, Tolerance
 from .reference import (
     DP_REFERENCE,
