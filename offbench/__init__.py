@@ -14,19 +14,9 @@ docs/api.md documents the API.
 from __future__ import annotations
 
 from offbench.building import make_env
-from offbench.registry import (
-    SPLITS,
-    AlgoEntry,
-    BuildContext,
-    EnvEntry,
-    UnknownIdError,
-    algo_registry,
-    env_registry,
-    register_algorithm,
-    register_env,
-)
-
-__version__ = "0.1.0"
+from offbench.contract import SPLITS, AlgoEntry, BuildContext, EnvEntry
+from offbench.registry import UnknownIdError, algo_registry, env_registry, register_algorithm, register_env
+from offbench.version import __version__
 
 __all__ = [
     "make_env",
@@ -45,6 +35,9 @@ __all__ = [
     "__version__",
 ]
 
+
+# run, load_results and summary import their modules when called: ``import offbench`` (which every
+# plugin's ``from offbench.contract import ...`` runs first) stays light, without torch or pandas.
 def run(*args, **kwargs):
     """Run a grid exactly as ``offbench run`` does (see :func:`offbench.api.run` and docs/api.md)."""
     from offbench.api import run as _run

@@ -8,7 +8,7 @@
     print(offbench.summary(result.episodes))
 
 :func:`run` takes a grid file, a :class:`~offbench.grid.Grid`, a list of
-:class:`~offbench.pipeline.Cell` or keyword arguments like the CLI's flags; it adds the reference
+:class:`~offbench.cells.Cell` or keyword arguments like the CLI's flags; it adds the reference
 policies (all-robot and the oracle) exactly as the CLI does, checks everything before any work
 starts and returns the episodes table of the grid's cells with every cell's outcome.
 """
@@ -24,11 +24,15 @@ from typing import Any
 
 import pandas as pd
 
+from offbench.cells import Cell, CellOutcome, CheckedCell
+from offbench.checking import check_cells
+from offbench.contract import REFERENCE_IDS
 from offbench.evaluation import EvalProtocol
+from offbench.executors import EXECUTORS, require_ray
 from offbench.grid import Grid, GridError, available_cpus, load_grid, parse_workers
-from offbench.pipeline import Cell, CellOutcome, CheckedCell, check_cells, run_grid
-from offbench.registry import REFERENCE_IDS
-from offbench.results import EPISODES_FILE, ResultsError
+from offbench.pipeline import run_grid
+from offbench.results import ResultsError
+from offbench.schema import EPISODES_FILE
 
 __all__ = ["run", "plan", "Plan", "RunResult"]
 
@@ -189,8 +193,6 @@ def plan(
 
 
 def _check_executor(executor: str, address: str | None) -> None:
-    from offbench.pipeline import EXECUTORS
-
     if executor not in EXECUTORS:
         raise GridError(f"unknown executor {executor!r}; choose one of {', '.join(EXECUTORS)}")
     if address is not None:
@@ -199,8 +201,6 @@ def _check_executor(executor: str, address: str | None) -> None:
         if not str(address).strip():
             raise GridError("--address is empty")
     if executor == "ray":
-        from offbench.ray_executor import require_ray
-
         require_ray()
 
 
@@ -300,7 +300,7 @@ def run(
 
     Args:
         grid: a grid file (TOML), a :class:`~offbench.grid.Grid`, a list of
-            :class:`~offbench.pipeline.Cell`, or None for keyword arguments only (no grid and
+            :class:`~offbench.cells.Cell`, or None for keyword arguments only (no grid and
             neither ``envs`` nor ``algos``: the default benchmark, with the quick budget).
         resume: skip cells that finished before and are unchanged (see the README's "Resume").
         yes: confirm a grid of more than 1,000 cells or a tuning sweep of more than 1,000

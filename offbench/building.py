@@ -10,8 +10,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+from offbench.contract import RESERVED_ENV_OPTIONS, SPLITS, AlgoEntry
 from offbench.options import OptionError, validate_options
-from offbench.registry import RESERVED_ENV_OPTIONS, SPLITS, AlgoEntry, env_registry
+from offbench.registry import env_registry
 
 __all__ = ["make_env", "check_env_options", "resolve_algo_config", "SPLITS"]
 

@@ -18,6 +18,12 @@ import tomllib
 from pathlib import Path
 from typing import Any, Sequence
 
+from offbench.errors import user_message
+from offbench.schema import RUN_FILE, WEIGHTS_FILE
+
+# Each command imports the modules it needs when it runs, so that ``offbench --help`` and a bad
+# flag answer at once instead of after importing torch, TorchRL and pandas.
+
 __all__ = ["main"]
 
 
@@ -215,7 +221,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from offbench import api
-    from offbench.pipeline import quiet_torchrl
+    from offbench.executors import quiet_torchrl
     from offbench.registry import algo_registry, env_registry
 
     quiet_torchrl()
@@ -260,7 +266,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             elif outcome.status == "ok":
                 tag = f"done in {outcome.seconds:.1f} s" + (f" (rerun: {outcome.note})" if outcome.note else "")
             else:
-                where = " (see run.json)" if (outcome.run_dir / "run.json").exists() and not outcome.kept_previous else ""
+                where = f" (see {RUN_FILE})" if (outcome.run_dir / RUN_FILE).exists() and not outcome.kept_previous else ""
                 tag = f"FAILED{where}: {outcome.error}" + (f"; {outcome.note}" if outcome.note else "")
             if not args.quiet or outcome.status == "failed":
                 progress.console.print(f"  {outcome.cell.run_id}: {tag}")
@@ -468,7 +474,7 @@ def _parser() -> argparse.ArgumentParser:
     evaluate = sub.add_parser(
         "evaluate",
         help="re-evaluate a finished run from its saved config and weights",
-        description="Rebuild a run's policy (loading policy.pt for learned ones), play the evaluation "
+        description=f"Rebuild a run's policy (loading {WEIGHTS_FILE} for learned ones), play the evaluation "
         "protocol again and compare with the stored episodes table (exit 1 if they differ).",
     )
     evaluate.add_argument("run_dir")
@@ -518,19 +524,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _user_error_types() -> tuple[type[BaseException], ...]:
+    from offbench.executors import RayUnavailableError
     from offbench.registry import BrokenEntryError, UnknownIdError
 
-    from offbench.ray_executor import RayUnavailableError
-
     return (BadInput, ValueError, LookupError, UnknownIdError, BrokenEntryError, OSError, RayUnavailableError)
-
-
-def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    if isinstance(exc, OSError) and exc.strerror:
-        where = f": {exc.filename}" if exc.filename else ""
-        text = f"{exc.strerror}{where}"
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 class _Terminated(KeyboardInterrupt):
@@ -568,7 +565,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         user = isinstance(exc, _user_error_types())
         hint = "" if user else " (an internal error: rerun with --debug for the traceback)"
-        print(f"offbench: error: {_one_line(exc)}{hint}", file=sys.stderr)
+        print(f"offbench: error: {user_message(exc)}{hint}", file=sys.stderr)
         return 2 if user else 1
     finally:
         if previous is not None:

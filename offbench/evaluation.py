@@ -21,41 +21,18 @@ from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType
 
 from offbench.envs.offload import DEFAULT_BUDGET_FRACS, budget_from_fraction
+from offbench.schema import EPISODE_COLUMNS, PROTOCOL_COLUMN
 
 __all__ = [
     "EvalProtocol",
     "evaluate_policy",
     "play_schedule",
     "derive_seed",
-    "EPISODE_COLUMNS",
+    "EPISODE_COLUMNS",  # defined in offbench.schema, importable from here too
     "ActionCheck",
     "InvalidActionError",
     "link_keys",
 ]
-
-#: Columns of the per-episode table :func:`evaluate_policy` returns (the pipeline adds run_id,
-#: env_id, env_config, algo and seed in front).
-EPISODE_COLUMNS = (
-    "episode",
-    "trial",
-    "trace_id",
-    "budget_frac",
-    "budget",
-    "return",
-    "loss_term",
-    "cost_term",
-    "n_reuse_robot",
-    "n_reuse_cloud",
-    "robot_queries",
-    "cloud_queries",
-    "accuracy",
-    "decisions",
-    "bytes_sent",
-    "masked_actions",
-    "cloud_answers",
-    "lost_requests",
-    "mean_cloud_delay",
-)
 
 
 def derive_seed(*parts: int | str) -> int:
@@ -367,5 +344,5 @@ def evaluate_policy(
     table["budget"] = budgets.numpy()[index]
     table["episode"] = table["trial"] * per_trial + table["episode"]
     table = table[list(EPISODE_COLUMNS)]
-    table.insert(0, "protocol", protocol.label)
+    table.insert(0, PROTOCOL_COLUMN, protocol.label)
     return table

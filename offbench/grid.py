@@ -37,10 +37,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from offbench.cells import Cell
+from offbench.contract import REFERENCE_IDS
 from offbench.evaluation import EvalProtocol
 from offbench.options import Option, OptionError
-from offbench.pipeline import Cell
-from offbench.registry import REFERENCE_IDS, algo_registry, env_registry
+from offbench.registry import algo_registry, env_registry
 from offbench.threads import cell_thread_count
 
 __all__ = [

@@ -19,21 +19,24 @@ Trust rules, so that a plugin can never change a number without a word:
 
 from __future__ import annotations
 
-import ast
 import difflib
-import functools
-import hashlib
-import importlib.util
-import inspect
-import os
-import re
-import sys
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any, Generic, TypeVar
 
-from offbench.options import Option, infer_options
+# The contract's names are importable from here too (plugins written before offbench.contract
+# existed import them from offbench.registry).
+from offbench.contract import (
+    REFERENCE_IDS,
+    RESERVED_ENV_OPTIONS,
+    SPLITS,
+    AlgoEntry,
+    BuildContext,
+    EnvEntry,
+    RegistrationError,
+)
+from offbench.errors import one_line
+from offbench.provenance import code_digest, source_digest
 
 __all__ = [
     "EnvEntry",
@@ -50,32 +53,13 @@ __all__ = [
     "REFERENCE_IDS",
     "SPLITS",
     "RESERVED_ENV_OPTIONS",
+    "source_digest",
 ]
 
 ENV_GROUP = "offbench.envs"
 ALGO_GROUP = "offbench.algorithms"
 #: The distribution whose entries are the built-ins.
 BUILTIN_DISTRIBUTION = "offbench"
-#: The two policies every normalised score is computed against; they can never be replaced.
-REFERENCE_IDS = ("all-robot", "oracle")
-_ENV_ID = re.compile(r"^[A-Za-z][A-Za-z0-9_.-]*-v\d+$")
-_ALGO_ID = re.compile(r"^[a-z][a-z0-9_.-]*$")
-#: The splits every scenario has: training traces, validation traces (for tuning) and test
-#: traces (the evaluation protocol), from disjoint data.
-SPLITS = ("train", "val", "test")
-
-#: Arguments of ``EnvEntry.make`` that offbench sets itself, with the reason (never options).
-RESERVED_ENV_OPTIONS = {
-    "num_envs": "offbench sets the batch size (the protocol decides it)",
-    "seed": "the cell's seed sets it (--seeds)",
-    "split": "offbench picks the split (test for evaluation, val for tuning, train for training)",
-    "privileged": "only the oracle's env has the privileged key, and offbench decides that",
-}
-
-
-def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
 
 
 class UnknownIdError(KeyError):
@@ -87,10 +71,6 @@ class UnknownIdError(KeyError):
 
 class BrokenEntryError(LookupError):
     """A requested id whose entry point could not be loaded or was refused (one-line reason)."""
-
-
-class RegistrationError(ValueError):
-    """An entry that cannot be registered (invalid, or its id is taken)."""
 
 
 @dataclass(frozen=True)
@@ -117,374 +97,16 @@ class EntrySource:
         return self.distribution == BUILTIN_DISTRIBUTION
 
     def code_digest(self) -> str | None:
-        """SHA-256 of the source of the defining module and of every module of its own top-level
-        package that it imports, directly or through others (None if the module has no file), so
-        that an edited plugin, or an edited helper module of an entry, is noticed even when the
-        version did not change (see :func:`source_digest`)."""
-        return source_digest(self.module)
+        """The digest of the code behind the entry (None if its module has no file): its defining
+        module, every module of its own top-level package that it imports, directly or through
+        others, and the harness modules every result goes through, so that an edited plugin, an
+        edited helper module of an entry or an edited evaluation is noticed even when the version
+        did not change (see :func:`offbench.provenance.code_digest`)."""
+        return code_digest(self.module)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-dict form (run.json, resume fingerprints)."""
         return {"distribution": self.distribution, "version": self.version, "module": self.module}
-
-
-def _spec_without_importing(name: str) -> Any:
-    """``importlib.util.find_spec(name)`` where that runs no code (a top-level name, or one whose
-    parent package is already imported), else None."""
-    parent = name.rpartition(".")[0]
-    if parent and parent not in sys.modules:
-        return None
-    try:
-        return importlib.util.find_spec(name)
-    except (ImportError, ValueError):
-        return None
-
-
-def _package_folders(package: str) -> list[str]:
-    """The folders a package's submodules live in, found without importing anything."""
-    loaded = sys.modules.get(package)
-    if loaded is not None:
-        return [str(folder) for folder in getattr(loaded, "__path__", None) or ()]
-    parent, _, name = package.rpartition(".")
-    if not parent or parent in sys.modules:
-        spec = _spec_without_importing(package)
-        return list(getattr(spec, "submodule_search_locations", None) or ())
-    return [folder for base in _package_folders(parent) for folder in [os.path.join(base, name)]
-            if os.path.isfile(os.path.join(folder, "__init__.py"))]
-
-
-def _source_file(module: str) -> str | None:
-    """The ``.py`` file of ``module``, found without running any code (so that reading
-    ``from pkg.helper import VALUE`` never imports ``pkg.helper``): a loaded module's own file,
-    else its import spec where finding that imports nothing, else a file in its package's
-    folders."""
-    loaded = sys.modules.get(module)
-    parent, _, name = module.rpartition(".")
-    if loaded is not None:
-        origin = getattr(getattr(loaded, "__spec__", None), "origin", None) or getattr(loaded, "__file__", None)
-    elif not parent or parent in sys.modules:
-        origin = getattr(_spec_without_importing(module), "origin", None)
-    elif name.isidentifier():
-        candidates = (os.path.join(folder, *parts) for folder in _package_folders(parent)
-                      for parts in ((name + ".py",), (name, "__init__.py")))
-        origin = next((path for path in candidates if os.path.isfile(path)), None)
-    else:
-        origin = None
-    if not isinstance(origin, str) or not origin.endswith(".py"):
-        return None
-    return origin
-
-
-#: An import statement: ``import a.b`` or ``from .x import (y, z)``, possibly indented (inside a
-#: function) and spread over parenthesised lines.
-_IMPORT_STATEMENT = re.compile(rb"^[ \t]*(?:from[ \t]+[\w.]+[ \t]+import[ \t]+(?:\([^)]*\)|[^\n]*)|import[ \t]+[^\n]*)", re.M)
-#: Import forms the statement pattern does not capture whole: a backslash continuation, or an
-#: import after ``:`` or ``;`` on one line (``if x: import y``). Files with one are parsed whole.
-_UNUSUAL_IMPORT = re.compile(rb"^[ \t]*(?:from|import)[ \t][^\n]*\\\r?$|[:;][ \t]*(?:from[ \t]+[\w.]+[ \t]+)?import[ \t]", re.M)
-
-
-def _import_nodes(source: bytes) -> list[ast.stmt]:
-    """The import statements of a file, read without running it.
-
-    Each statement the pattern finds is parsed on its own (parsing whole files made
-    fingerprinting a grid's entries take half a second); a file with an import form the pattern
-    does not capture whole, or a statement that does not parse alone, is parsed whole instead
-    (a line of a docstring that reads like an import also sends its file there).
-    """
-    nodes: list[ast.stmt] = []
-    whole = _UNUSUAL_IMPORT.search(source) is not None
-    if not whole:
-        for match in _IMPORT_STATEMENT.finditer(source):
-            try:
-                nodes.extend(ast.parse(match.group(0).strip()).body)
-            except (SyntaxError, ValueError):
-                whole = True
-                break
-    if whole:
-        try:
-            tree = ast.parse(source)
-        except (SyntaxError, ValueError):  # a file Python cannot compile: its bytes still count
-            return nodes
-        nodes = [node for node in ast.walk(tree) if isinstance(node, (ast.Import, ast.ImportFrom))]
-    return nodes
-
-
-def _imported_modules(module: str, path: str, source: bytes) -> set[str]:
-    """Absolute names of the modules ``module``'s source imports (anywhere in the file)."""
-    package = module if path.endswith("__init__.py") else module.rpartition(".")[0]
-    names: set[str] = set()
-    for node in _import_nodes(source):
-        if isinstance(node, ast.Import):
-            names.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            try:
-                base = importlib.util.resolve_name("." * node.level + (node.module or ""), package) \
-                    if node.level else (node.module or "")
-            except (ImportError, ValueError):
-                continue
-            names.add(base)
-            # "from pkg import name" may name a submodule (resolved by path, never imported).
-            names.update(f"{base}.{alias.name}" for alias in node.names if alias.name != "*")
-    return {name for name in names if name}
-
-
-_IMPORTS: dict[tuple[str, str, bytes], frozenset[str]] = {}
-
-
-def _read_source(module: str, path: str) -> tuple[bytes, frozenset[str]] | None:
-    """A source file's bytes (read every time: an edit is never missed, whatever the file
-    system's timestamps) and the modules it imports (parsed once per content)."""
-    try:
-        with open(path, "rb") as handle:
-            source = handle.read()
-    except OSError:
-        return None
-    key = (module, path, hashlib.blake2b(source, digest_size=16).digest())
-    imports = _IMPORTS.get(key)
-    if imports is None:
-        imports = _IMPORTS[key] = frozenset(_imported_modules(module, path, source))
-    return source, imports
-
-
-def source_digest(module: str) -> str | None:
-    """SHA-256 over the source files of ``module`` and of the modules of its top-level package
-    that it imports, transitively (each file's module name and bytes, in name order).
-
-    Imports are read statically (``import``/``from ... import`` anywhere in a file, function
-    bodies included), so the digest covers a learner's shared helpers and networks as well as
-    its own file. Modules outside the top-level package (torch, TorchRL, ...) are covered by the
-    library versions of the fingerprint instead. None if ``module`` has no source file.
-    """
-    top = module.split(".")[0]
-    root = _source_file(module)
-    if root is None:
-        return None
-    seen: dict[str, bytes] = {}
-    pending = [module]
-    while pending:
-        name = pending.pop()
-        if name in seen:
-            continue
-        path = _source_file(name)
-        read = _read_source(name, path) if path is not None else None
-        if read is None:
-            continue
-        source, imports = read
-        seen[name] = source
-        for imported in imports:
-            if (imported == top or imported.startswith(top + ".")) and imported not in seen:
-                pending.append(imported)
-    digest = hashlib.sha256()
-    for name in sorted(seen):
-        digest.update(f"{name}|{len(seen[name])}|".encode())
-        digest.update(seen[name])
-    return digest.hexdigest()
-
-
-@dataclass(frozen=True)
-class EnvEntry:
-    """A registered scenario.
-
-    Attributes:
-        id: versioned id, ``Name-vN`` (changing behaviour bumps N).
-        description: one line for ``offbench list``.
-        make: ``make(*, num_envs, seed, split, **options) -> EnvBase`` (usually an
-            :class:`~offbench.envs.offload.OffloadEnv`).
-        options: the options ``make`` takes besides ``num_envs``, ``seed`` and ``split``, declared
-            as :class:`~offbench.options.Option` (types, ranges, choices). Declaring them is
-            expected: offbench then checks every ``--env-opt`` before any work starts. Without a
-            declaration they are read off ``make``'s signature (types from the defaults), and a
-            ``make(**options)`` that takes anything is checked by building the env once.
-    """
-
-    id: str
-    description: str
-    make: Callable[..., Any]
-    options: Mapping[str, Option] | None = None
-
-    def option_schema(self) -> dict[str, Option] | None:
-        """The declared options, else those read off ``make``'s signature; None when ``make``
-        takes ``**options`` without a declaration (then only building the env can check them)."""
-        if self.options is not None:
-            return dict(self.options)
-        params = inspect.signature(self.make).parameters
-        if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-            return None
-        schema: dict[str, Option] = {}
-        for name, param in params.items():
-            if name in RESERVED_ENV_OPTIONS or param.kind not in (
-                inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD
-            ):
-                continue
-            default = None if param.default is inspect.Parameter.empty else param.default
-            option = infer_options({name: default})[name]
-            # A signature says the kind, not the range: keep the kind only.
-            schema[name] = Option(option.kind, default=default, nullable=default is None,
-                                  min_length=0 if option.element_kind else 1)
-        return schema
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.id, str) or not _ENV_ID.match(self.id):
-            raise RegistrationError(f"env id {self.id!r} must look like Name-vN (e.g. Faces-v0)")
-        if not callable(self.make):
-            raise RegistrationError(f"env {self.id!r}: make must be callable")
-        _check_option_schema(self.id, self.options, env=True)
-
-
-@dataclass
-class BuildContext:
-    """What an algorithm's ``build`` and ``train`` get to make and train a policy.
-
-    Attributes:
-        env_id: the cell's env id.
-        env: the evaluation env, on the test split (read its specs, ``observation_names`` and
-            ``horizon``; never step it, never tune on it).
-        seed: the cell's seed (the pipeline has also seeded torch's global generator with it).
-        config: the algorithm's resolved config: ``AlgoEntry.defaults``, then the env's
-            ``env_defaults``, then the preset, then the user's options (``--algo-opt``, a grid
-            file's ``[algo_options.<id>]`` and, for learners, the training budget).
-        make_env: ``make_env(split=..., num_envs=..., seed=..., **options)`` builds the cell's
-            scenario (with the cell's options) on another split: ``"val"`` for tuning, ``"train"``
-            for training. Asking for a split the entry did not declare in ``AlgoEntry.splits``
-            fails, and ``"test"`` is never available here.
-        protocol: the evaluation protocol (an ``EvalProtocol``); a tuning sweep plays its budget
-            fractions on validation traces.
-        progress: whether training may show a progress bar.
-        entry: the algorithm's own registry entry.
-    """
-
-    env_id: str
-    env: Any
-    seed: int
-    config: dict[str, Any]
-    make_env: Callable[..., Any]
-    protocol: Any = None
-    progress: bool = False
-    entry: Any = None
-
-
-@dataclass(frozen=True)
-class AlgoEntry:
-    """A registered policy or learning algorithm.
-
-    Attributes:
-        id: lower-case id (``all-robot``, ``a2c-lstm``).
-        description: one line for ``offbench list``.
-        build: ``build(ctx: BuildContext) -> policy``: a tensordict module that reads
-            ``"observation"`` and ``"action_mask"`` and writes ``"action"``, an int64 tensor of
-            shape ``[num_envs]`` with values 0..3. A policy may record what tuning chose as a
-            JSON-serialisable ``policy.tuning`` attribute; run.json stores it.
-        train: for learning algorithms, ``train(ctx, policy, run_dir) -> dict`` trains the policy
-            in place before evaluation (writing train.csv and weights into ``run_dir``) and returns
-            a summary for run.json; None for fixed policies.
-        stochastic: whether its actions are random. A stochastic entry needs ``reseed``.
-        reseed: ``reseed(policy, seed)`` restarts the policy's own random stream; the pipeline
-            calls it before every evaluation trial with a seed derived from the cell's seed.
-        privileged: whether it reads the ``"privileged"`` key (only the hindsight oracle may).
-        defaults: default config values (overridable from the CLI and grid files).
-        env_defaults: per-env overrides of ``defaults`` (``{env_id: {key: value}}``).
-        presets: named sets of values selected by the config key ``preset``.
-        options: declarations of the config keys (types, ranges); keys not declared get an option
-            inferred from their default (:func:`~offbench.options.infer_options`).
-        wrap_env: ``wrap_env(env, policy) -> env`` adds what the policy needs around the env it
-            acts in (e.g. recurrent-state primers); None for policies that need nothing.
-        load: ``load(policy, run_dir) -> dict`` loads the weights ``train`` saved into
-            ``run_dir`` (``offbench evaluate`` uses it); None when the policy has no weights.
-        splits: the splits ``build`` and ``train`` read through ``ctx.make_env`` (besides the test
-            env in ``ctx.env``): ``()`` for none, ``("val",)`` for a policy tuned on validation
-            traces, ``("train",)`` for a learner. They are validated before any work starts and
-            fingerprinted for resume. None (the default for plugins) means train and val.
-        sweep_size: ``sweep_size(config) -> int``: how many candidates the policy's tuning sweep
-            plays; a sweep over 1,000 candidates needs the user's confirmation (``--yes``).
-        quick_frames: the learner's **quick** training budget in frames (``--quick`` and the
-            default benchmark), chosen so that it trains in about a minute on one core and is
-            seeded like the full budget; None: :data:`offbench.grid.QUICK_TRAIN` (250,000).
-    """
-
-    id: str
-    description: str
-    build: Callable[[BuildContext], Any]
-    train: Callable[[BuildContext, Any, Any], dict[str, Any]] | None = None
-    stochastic: bool = False
-    reseed: Callable[[Any, int], None] | None = None
-    privileged: bool = False
-    defaults: dict[str, Any] = field(default_factory=dict)
-    env_defaults: dict[str, dict[str, Any]] = field(default_factory=dict)
-    presets: dict[str, dict[str, Any]] = field(default_factory=dict)
-    options: Mapping[str, Option] | None = None
-    wrap_env: Callable[[Any, Any], Any] | None = None
-    load: Callable[[Any, Any], dict[str, Any]] | None = None
-    splits: tuple[str, ...] | None = None
-    sweep_size: Callable[[dict[str, Any]], int] | None = None
-    quick_frames: int | None = None
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.id, str) or not _ALGO_ID.match(self.id):
-            raise RegistrationError(f"algorithm id {self.id!r} must be lower-case, e.g. all-robot")
-        if not callable(self.build):
-            raise RegistrationError(f"algorithm {self.id!r}: build must be callable")
-        if self.stochastic and self.reseed is None:
-            raise RegistrationError(
-                f"algorithm {self.id!r} is stochastic=True but has no reseed: give "
-                "reseed=lambda policy, seed: ... so that every trial is seeded (results would "
-                "otherwise depend on the process's global random state)"
-            )
-        if self.splits is not None:
-            bad = [s for s in self.splits if s not in ("train", "val")]
-            if bad:
-                raise RegistrationError(
-                    f"algorithm {self.id!r}: splits may name 'train' and 'val' only, got {bad}"
-                )
-            object.__setattr__(self, "splits", tuple(self.splits))
-        if self.quick_frames is not None:
-            if self.train is None:
-                raise RegistrationError(f"algorithm {self.id!r}: quick_frames is for learners (it has no train)")
-            if isinstance(self.quick_frames, bool) or not isinstance(self.quick_frames, int) or self.quick_frames < 1:
-                raise RegistrationError(
-                    f"algorithm {self.id!r}: quick_frames must be a positive int, got {self.quick_frames!r}"
-                )
-        _check_option_schema(self.id, self.options, env=False)
-        unknown = sorted(set(self.options or {}) - set(self.defaults))
-        if unknown:
-            raise RegistrationError(
-                f"algorithm {self.id!r} declares options without a default: {', '.join(unknown)}"
-            )
-
-    @property
-    def learns(self) -> bool:
-        """Whether the pipeline trains this policy before evaluating it."""
-        return self.train is not None
-
-    @property
-    def used_splits(self) -> tuple[str, ...]:
-        """The splits besides test that the policy reads (``splits``, or train and val)."""
-        return ("train", "val") if self.splits is None else self.splits
-
-    def option_schema(self) -> dict[str, Option]:
-        """Every config key with its declaration (declared ones, the rest inferred)."""
-        schema = infer_options(self.defaults)
-        if "preset" in self.defaults and self.presets:
-            schema["preset"] = Option("str", default=self.defaults["preset"], choices=tuple(sorted(self.presets)))
-        if "frames" in self.defaults:
-            schema["frames"] = Option("int", default=self.defaults["frames"], low=1, doc="training frames")
-        if "time_limit" in self.defaults:
-            schema["time_limit"] = Option(
-                "float", default=self.defaults["time_limit"], low=0.0, low_open=True, nullable=True,
-                doc="training seconds at most (a safety cap)",
-            )
-        schema.update(self.options or {})
-        return schema
-
-
-def _check_option_schema(owner: str, options: Mapping[str, Option] | None, *, env: bool) -> None:
-    if options is None:
-        return
-    for name, option in options.items():
-        if not isinstance(option, Option):
-            raise RegistrationError(f"{owner}: option {name!r} must be an offbench.options.Option")
-    reserved = {"num_envs", "seed", "split"} & set(options)
-    if reserved and env:
-        raise RegistrationError(f"{owner}: {', '.join(sorted(reserved))} are set by offbench, not options")
 
 
 E = TypeVar("E", EnvEntry, AlgoEntry)
@@ -549,7 +171,7 @@ class Registry(Generic[E]):
             try:
                 obj = ep.load()
             except Exception as exc:  # a plugin's import error must not block anything else
-                broken[name] = f"cannot load {ep.value} ({source}): {_one_line(exc)}"
+                broken[name] = f"cannot load {ep.value} ({source}): {one_line(exc)}"
                 continue
             if not isinstance(obj, self.entry_type):
                 broken[name] = (

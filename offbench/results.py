@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import platform
-import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,6 +17,13 @@ from typing import Any
 import pandas as pd
 
 from offbench.atomic import atomic_write, atomic_write_json, atomic_write_text
+from offbench.contract import REFERENCE_IDS
+from offbench.errors import first_line, one_line
+
+# canonical_json, versions and git_commit live in offbench.provenance, the file names in
+# offbench.schema; all stay importable from here.
+from offbench.provenance import canonical_json, git_commit, versions
+from offbench.schema import EPISODES_FILE, RUN_FILE
 
 __all__ = [
     "atomic_write_text",
@@ -34,9 +39,6 @@ __all__ = [
     "versions",
     "git_commit",
 ]
-
-RUN_FILE = "run.json"
-EPISODES_FILE = "episodes.parquet"
 
 
 class ResultsError(ValueError):
@@ -109,7 +111,7 @@ class Results:
         """One line per failed run and per ignored item: what a summary must say it left out."""
         lines = []
         for run in self.failed:
-            error = (str(run.get("error") or "").strip().splitlines() or ["no error recorded"])[0]
+            error = first_line(run.get("error"), "no error recorded")
             lines.append(f"failed run {run.get('run_id', '?')}: {error}")
         lines.extend(f"ignored {path}: {reason}" for path, reason in self.ignored)
         return lines
@@ -177,7 +179,7 @@ def load_results(results_dir: str | Path) -> Results:
         try:
             run = json.loads(run_file.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            results.ignored.append((run_file, f"cannot be read as JSON: {str(exc).splitlines()[0]}"))
+            results.ignored.append((run_file, f"cannot be read as JSON: {one_line(exc, kind=False)}"))
             continue
         if not isinstance(run, dict):
             results.ignored.append((run_file, "not a JSON object"))
@@ -200,8 +202,7 @@ def load_results(results_dir: str | Path) -> Results:
         try:
             table = pd.read_parquet(table_path)
         except Exception as exc:  # pyarrow raises several types for torn or foreign files
-            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            results.ignored.append((table_path, f"cannot be read (truncated or not Parquet): {reason}"))
+            results.ignored.append((table_path, f"cannot be read (truncated or not Parquet): {one_line(exc, kind=False)}"))
             continue
         problem = _table_problem(table, run_id, run)
         if problem is not None:
@@ -221,11 +222,6 @@ def load_results(results_dir: str | Path) -> Results:
     return results
 
 
-def canonical_json(obj: Any) -> str:
-    """One text per value, whatever the key order: what run ids and fingerprints compare."""
-    return json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
-
-
 #: Columns that make one policy's runs comparable: the block (env, its options, the protocol) and the policy.
 _POLICY_KEYS = ("env_id", "env_config", "protocol", "algo")
 
@@ -241,8 +237,6 @@ def _label_variants(results: Results) -> None:
     two runs share a configuration and a seed). The reference policies are never renamed: they
     have no configuration and are paired by name.
     """
-    from offbench.registry import REFERENCE_IDS
-
     episodes = results.episodes
     keys = [key for key in _POLICY_KEYS if key in episodes.columns]  # older tables lack "protocol"
     if "algo" not in keys or "seed" not in episodes:
@@ -282,45 +276,3 @@ def load_episodes(results_dir: str | Path) -> tuple[pd.DataFrame, list[dict[str,
     """
     results = load_results(results_dir)
     return results.episodes, results.failed
-
-
-def git_commit(path: str | Path | None = None) -> str | None:
-    """The commit of the git checkout holding ``path`` (this package by default), if any.
-
-    A ``-dirty`` suffix marks uncommitted changes.
-    """
-    where = Path(path) if path else Path(__file__).resolve().parent
-    try:
-        commit = subprocess.run(
-            ["git", "-C", str(where), "rev-parse", "HEAD"],
-            capture_output=True, text=True, timeout=5, check=True,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(where), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True, text=True, timeout=5, check=True,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return commit + ("-dirty" if dirty else "") if commit else None
-
-
-def versions() -> dict[str, Any]:
-    """Versions of offbench and the libraries that decide its numbers."""
-    import numpy
-    import tensordict
-    import torch
-    import torchrl
-
-    from offbench import __version__
-
-    return {
-        "offbench": __version__,
-        "torch": torch.__version__,
-        "torchrl": torchrl.__version__,
-        "tensordict": tensordict.__version__,
-        "numpy": numpy.__version__,
-        "pandas": pd.__version__,
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-        "git_commit": git_commit(),
-    }

@@ -22,6 +22,8 @@ import numpy as np
 import pandas as pd
 
 from offbench import stats
+from offbench.contract import REFERENCE_IDS
+from offbench.stat_tables import aggregate_table, run_scores
 
 __all__ = [
     "REFERENCE_ALGOS",
@@ -38,8 +40,8 @@ __all__ = [
     "overall_table",
 ]
 
-#: The two policies every score is normalised by.
-REFERENCE_ALGOS = ("all-robot", "oracle")
+#: The two policies every score is normalised by (:data:`offbench.contract.REFERENCE_IDS`).
+REFERENCE_ALGOS = REFERENCE_IDS
 #: Columns of a block: episodes pair, and policies compare, only within one.
 BLOCK_KEYS = ["env_id", "env_config", "protocol"]
 #: Columns that identify one episode across policies.
@@ -74,6 +76,8 @@ def with_block_columns(episodes: pd.DataFrame) -> pd.DataFrame:
 def block_label(env_id: str, env_config: str = "", protocol: str = "") -> str:
     """A block's title: the env id, its options (canonical JSON) and its protocol, when it is
     known and not the paper's (100 traces x budgets {0.1, 0.2, 0.5, 0.7, 1.0} x 4 trials)."""
+    # Imported here: the evaluation imports torch and TorchRL (seconds), which reading and scoring
+    # tables (the report, the summary) never needs.
     from offbench.evaluation import EvalProtocol
 
     label = f"{env_id} {env_config}" if env_config else str(env_id)
@@ -218,7 +222,7 @@ def run_table(scored: pd.DataFrame) -> pd.DataFrame:
         Columns ``run_id``, the block keys, ``algo``, ``seed``, ``block`` (the block's label),
         ``score`` and ``episodes`` (scored episodes). Runs with no scored episode are left out.
     """
-    runs = stats.run_scores(scored, value="score", keep=(*BLOCK_KEYS, "algo", "seed"))
+    runs = run_scores(scored, value="score", keep=(*BLOCK_KEYS, "algo", "seed"))
     runs.insert(len(BLOCK_KEYS) + 3, "block", _labels(runs) if len(runs) else [])
     return runs
 
@@ -271,7 +275,7 @@ def summary_table(
     """
     scored = add_normalized_score(episodes)
     per_run = run_table(scored)
-    estimates = stats.aggregate_table(
+    estimates = aggregate_table(
         per_run, by=[*BLOCK_KEYS, "algo"], stratum="block", value="score", metrics=("iqm", "mean"),
         reps=reps, confidence=confidence, seed=seed,
     ).set_index([*BLOCK_KEYS, "algo"])
@@ -337,7 +341,7 @@ def overall_table(
     runs = runs[runs["algo"].isin(shared)]
     if runs.empty:
         return None
-    table = stats.aggregate_table(
+    table = aggregate_table(
         runs, by="algo", stratum="block", value="score", reps=reps, confidence=confidence,
         seed=int(stats.derive_rng(seed, "overall").integers(2**31 - 1)),
     )

@@ -14,6 +14,9 @@ This module adds only what scipy lacks: the interquartile mean, strata of a sing
 two observations per sample; a single run is the same in every resample, so it is held fixed),
 probability of improvement and performance profiles.
 
+Everything here works on arrays (numpy, scipy); :mod:`offbench.stat_tables` applies it to tidy
+pandas tables (per-run scores by policy and env, improvement matrices, profiles per policy).
+
 rliable itself is not a dependency: it does not install next to pandas 3. Every random function
 takes a ``seed`` (an int, or a :class:`numpy.random.Generator` to draw from), so the same seed
 gives the same numbers in any process.
@@ -32,7 +35,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import pandas as pd
 import scipy.stats
 
 __all__ = [
@@ -44,13 +46,9 @@ __all__ = [
     "percentile_interval",
     "interval_estimate",
     "aggregate_estimates",
-    "run_scores",
-    "aggregate_table",
     "probability_of_improvement",
     "probability_of_improvement_interval",
-    "improvement_matrix",
-    "performance_profile",
-    "performance_profiles",
+    "profile_band",
     "derive_rng",
 ]
 
@@ -361,84 +359,6 @@ def aggregate_estimates(
     }
 
 
-# ----------------------------------------------------------------------- tidy frames
-def run_scores(
-    episodes: pd.DataFrame,
-    *,
-    value: str = "score",
-    run: str = "run_id",
-    keep: Sequence[str] = ("env", "algo", "seed"),
-) -> pd.DataFrame:
-    """One row per run: the mean of ``value`` over the run's episodes.
-
-    Episodes whose value is NaN (a normalised score with a zero denominator) are left out of their
-    run's mean; a run with no finite value at all is dropped.
-
-    Args:
-        episodes: a tidy episodes table.
-        value: the column to average.
-        run: the column naming the run.
-        keep: columns constant within a run to carry along (those present are kept).
-
-    Returns:
-        Columns ``run``, the ``keep`` columns present, ``value`` and ``episodes`` (scored count).
-    """
-    if run not in episodes or value not in episodes:
-        raise ValueError(f"run_scores needs columns {run!r} and {value!r}")
-    keys = [run, *[k for k in keep if k in episodes and k != run]]
-    finite = episodes[np.isfinite(episodes[value].to_numpy(dtype=float))]
-    grouped = finite.groupby(keys, sort=True, dropna=False)[value]
-    table = grouped.agg(["mean", "size"]).reset_index()
-    return table.rename(columns={"mean": value, "size": "episodes"})
-
-
-def _strata_of(runs: pd.DataFrame, stratum: str, value: str) -> list[np.ndarray]:
-    return [g[value].to_numpy(dtype=float) for _, g in runs.groupby(stratum, sort=True)]
-
-
-def aggregate_table(
-    runs: pd.DataFrame,
-    *,
-    by: str | Sequence[str] = "algo",
-    stratum: str = "env",
-    value: str = "score",
-    metrics: Sequence[str] = ("iqm", "mean", "median"),
-    reps: int = DEFAULT_REPS,
-    confidence: float = 0.95,
-    seed: int = 0,
-) -> pd.DataFrame:
-    """IQM, mean and median with intervals per group (policy), stratified by env.
-
-    Args:
-        runs: one row per run (see :func:`run_scores`).
-        by: the column(s) of groups to compare.
-        stratum: the column of strata (resampling happens within each).
-        value: the per-run score column.
-        metrics: names from :data:`AGGREGATES`.
-        reps: bootstrap resamples.
-        confidence: interval coverage.
-        seed: int seed; each group's stream derives from ``(seed, group)``.
-
-    Returns:
-        One row per group: the ``by`` column(s), ``runs``, ``strata``, and per metric its point
-        estimate and ``<metric>_low``, ``<metric>_high``.
-    """
-    keys = [by] if isinstance(by, str) else list(by)
-    rows = []
-    for group, frame in runs.groupby(keys, sort=True):
-        names = group if isinstance(group, tuple) else (group,)
-        estimates = aggregate_estimates(
-            _strata_of(frame, stratum, value), metrics=metrics, reps=reps, confidence=confidence,
-            seed=derive_rng(seed, *keys, *names),
-        )
-        row = {**dict(zip(keys, names)), "runs": len(frame), "strata": frame[stratum].nunique()}
-        for name, est in estimates.items():
-            row.update({name: est.point, f"{name}_low": est.low, f"{name}_high": est.high})
-        rows.append(row)
-    columns = [*keys, "runs", "strata", *[f"{m}{s}" for m in metrics for s in ("", "_low", "_high")]]
-    return pd.DataFrame(rows, columns=columns)
-
-
 # ---------------------------------------------------------- probability of improvement
 def _wins(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """P(X > Y) over every (x_i, y_j) pair along the last axes, ties counting 1/2."""
@@ -525,57 +445,6 @@ def probability_of_improvement_interval(
     return _interval(point, low, high)
 
 
-def improvement_matrix(
-    runs: pd.DataFrame,
-    *,
-    by: str = "algo",
-    stratum: str = "env",
-    value: str = "score",
-    order: Sequence[str] | None = None,
-    paired: bool = False,
-    reps: int = DEFAULT_REPS,
-    confidence: float = 0.95,
-    seed: int = 0,
-) -> pd.DataFrame:
-    """P(X > Y) with intervals for every ordered pair of groups (policies).
-
-    Only strata where both groups have runs count for a pair. When ``paired``, runs are matched
-    by their order within each stratum (sort ``runs`` by seed first).
-
-    Args:
-        runs: one row per run.
-        by: the column of groups.
-        stratum: the column of strata.
-        value: the per-run score column.
-        order: groups to compare, in this order (default: sorted).
-        paired: see :func:`probability_of_improvement`.
-        reps: bootstrap resamples.
-        confidence: interval coverage.
-        seed: int seed; each pair's stream derives from ``(seed, x, y)``.
-
-    Returns:
-        Long form: ``x``, ``y``, ``point``, ``low``, ``high``, ``strata`` (X != Y only).
-    """
-    groups = list(order) if order is not None else sorted(runs[by].unique())
-    per_group = {g: dict(tuple(runs[runs[by] == g].groupby(stratum, sort=True))) for g in groups}
-    rows = []
-    for gx in groups:
-        for gy in groups:
-            if gx == gy:
-                continue
-            shared = sorted(set(per_group[gx]) & set(per_group[gy]))
-            if not shared:
-                continue
-            xs = [per_group[gx][s][value].to_numpy(dtype=float) for s in shared]
-            ys = [per_group[gy][s][value].to_numpy(dtype=float) for s in shared]
-            est = probability_of_improvement_interval(
-                xs, ys, paired=paired, reps=reps, confidence=confidence, seed=derive_rng(seed, gx, gy)
-            )
-            rows.append({"x": gx, "y": gy, "point": est.point, "low": est.low, "high": est.high,
-                         "strata": len(shared)})
-    return pd.DataFrame(rows, columns=["x", "y", "point", "low", "high", "strata"])
-
-
 # ------------------------------------------------------------------ performance profiles
 def _fractions_above(strata: Sequence, taus: np.ndarray) -> list[np.ndarray]:
     """Per stratum, a ``(taus, runs)`` array: the fraction of each run's values above each tau."""
@@ -592,15 +461,15 @@ def _fractions_above(strata: Sequence, taus: np.ndarray) -> list[np.ndarray]:
     return out
 
 
-def performance_profile(
+def profile_band(
     strata: Sequence,
     taus: np.ndarray | Sequence[float],
     *,
     reps: int = DEFAULT_REPS,
     confidence: float = 0.95,
     seed: SeedLike = 0,
-) -> pd.DataFrame:
-    """The fraction of scores above each threshold tau, with stratified bootstrap bands.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The fraction of scores above each threshold tau, with a stratified bootstrap band.
 
     A stratum is a sequence of runs; a run is either one number (its score: a *run-score*
     profile, the fraction of runs above tau) or an array of its episodes' scores (an
@@ -616,7 +485,7 @@ def performance_profile(
         seed: int seed or Generator.
 
     Returns:
-        One row per tau: ``tau``, ``point``, ``low``, ``high``.
+        ``(point, low, high)``, one value per tau each.
     """
     taus = np.asarray(taus, dtype=float).reshape(-1)
     fractions = _fractions_above(strata, taus)
@@ -626,47 +495,4 @@ def performance_profile(
 
     point = statistic(*fractions)
     _, low, high = _bootstrap(fractions, statistic, reps=reps, confidence=confidence, rng=derive_rng(seed, "profile"))
-    return pd.DataFrame({"tau": taus, "point": point, "low": np.minimum(low, point), "high": np.maximum(high, point)})
-
-
-def performance_profiles(
-    episodes: pd.DataFrame,
-    taus: np.ndarray | Sequence[float],
-    *,
-    by: str = "algo",
-    stratum: str = "env",
-    run: str = "run_id",
-    value: str = "score",
-    reps: int = DEFAULT_REPS,
-    confidence: float = 0.95,
-    seed: int = 0,
-) -> pd.DataFrame:
-    """Episode-score performance profiles per group from a tidy episodes table.
-
-    NaN values (unscored episodes) are left out.
-
-    Args:
-        episodes: one row per episode.
-        taus: thresholds.
-        by: the column of groups (one profile each).
-        stratum: the column of strata.
-        run: the column naming runs (the resampled unit).
-        value: the episode score column.
-        reps: bootstrap resamples.
-        confidence: band coverage.
-        seed: int seed; each group's stream derives from ``(seed, group)``.
-
-    Returns:
-        Long form: ``by``, ``tau``, ``point``, ``low``, ``high``.
-    """
-    finite = episodes[np.isfinite(episodes[value].to_numpy(dtype=float))]
-    parts = []
-    for group, frame in finite.groupby(by, sort=True):
-        strata = [
-            [r[value].to_numpy(dtype=float) for _, r in s.groupby(run, sort=True)]
-            for _, s in frame.groupby(stratum, sort=True)
-        ]
-        profile = performance_profile(strata, taus, reps=reps, confidence=confidence, seed=derive_rng(seed, by, group))
-        profile.insert(0, by, group)
-        parts.append(profile)
-    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=[by, "tau", "point", "low", "high"])
+    return point, np.minimum(low, point), np.maximum(high, point)

@@ -12,7 +12,8 @@ import time
 import pandas as pd
 import pytest
 
-from offbench.pipeline import cell_from_run, verify_episodes
+from offbench.cells import cell_from_run
+from offbench.resume import verify_episodes
 from offbench.results import load_episodes, read_run
 
 GRID = ["--env", "Faces-v0", "--algo", "random,all-cloud", "--seeds", "0,1,2", "--num-traces", "3",

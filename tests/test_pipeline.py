@@ -12,10 +12,11 @@ import pandas as pd
 import pytest
 import torch
 
-from offbench.evaluation import EPISODE_COLUMNS, EvalProtocol
-from offbench.pipeline import Cell, CheckedCell, check_cells, run_cell, run_grid, validate_cells
+from offbench.evaluation import EvalProtocol
+from offbench.pipeline import Cell, CheckedCell, check_cells, run_cell, run_grid
 from offbench.registry import AlgoEntry, algo_registry
 from offbench.results import load_episodes
+from offbench.schema import EPISODE_COLUMNS
 from offbench.scores import add_normalized_score, summary_table
 
 SMALL = EvalProtocol(num_traces=6, budget_fracs=(0.1, 0.5, 1.0), trials=2)
@@ -123,7 +124,7 @@ def test_workers_give_the_same_results(tmp_path):
 
 
 def test_parallel_runs_start_the_longest_cells_first_and_return_outcomes_in_grid_order(tmp_path):
-    from offbench.pipeline import dispatch_order
+    from offbench.checking import dispatch_order
 
     cells = [
         _cell("random"),
@@ -146,7 +147,7 @@ def test_the_local_pool_submits_cells_in_dispatch_order(tmp_path, monkeypatch):
     """run_grid hands cells to its workers longest first (an in-process pool records the order)."""
     from concurrent.futures import Future
 
-    import offbench.pipeline as pipeline
+    import offbench.executors as executors
 
     submitted = []
 
@@ -163,7 +164,7 @@ def test_the_local_pool_submits_cells_in_dispatch_order(tmp_path, monkeypatch):
         def shutdown(self, *args, **kwargs):
             pass
 
-    monkeypatch.setattr(pipeline, "ProcessPoolExecutor", RecordingPool)
+    monkeypatch.setattr(executors, "ProcessPoolExecutor", RecordingPool)
     cells = [_cell("all-robot"), Cell("Faces-v0", "ppo", seed=0, algo_options={"frames": 1024, "num_envs": 8,
                                                                              "rollout": 16}), _cell("oracle")]
     outcomes = run_grid(cells, tmp_path, workers=2)
@@ -189,32 +190,32 @@ def test_normalized_score_pairs_episodes(tmp_path):
         add_normalized_score(episodes[episodes.algo != "oracle"])
 
 
-def test_validate_cells_rejects_bad_input_before_work():
+def test_check_cells_rejects_bad_input_before_work():
     with pytest.raises(KeyError, match="did you mean all-robot"):
-        validate_cells([_cell("all-robots")])
+        check_cells([_cell("all-robots")])
     with pytest.raises(ValueError, match="has no option"):
-        validate_cells([_cell("threshold", algo_options={"treshold": 0.5})])
+        check_cells([_cell("threshold", algo_options={"treshold": 0.5})])
     with pytest.raises(ValueError, match="has no option .rewrd.; did you mean reward"):
-        validate_cells([_cell("all-robot", env_options={"rewrd": "paper-text"})])
+        check_cells([_cell("all-robot", env_options={"rewrd": "paper-text"})])
     with pytest.raises(ValueError, match="outside"):
         EvalProtocol(budget_fracs=(0.0, 0.5))
     with pytest.raises(ValueError, match="asks for 500"):
-        validate_cells([Cell("Faces-v0", "all-robot", protocol=EvalProtocol(num_traces=500))])
+        check_cells([Cell("Faces-v0", "all-robot", protocol=EvalProtocol(num_traces=500))])
 
 
 def test_tuning_uses_validation_traces_never_test(tmp_path, monkeypatch):
-    import offbench.pipeline as pipeline
+    import offbench.context as context
 
     cell = _cell("threshold", algo_options={"step": 0.25})
     fingerprint = check_cells([cell])[0].fingerprint
     splits = []
-    real = pipeline.make_env
+    real = context.make_env
 
     def spy(env_id, **kwargs):
         splits.append(kwargs.get("split"))
         return real(env_id, **kwargs)
 
-    monkeypatch.setattr(pipeline, "make_env", spy)
+    monkeypatch.setattr(context, "make_env", spy)
     outcome = run_cell(cell, tmp_path, fingerprint=fingerprint)
     assert outcome.status == "ok", outcome.error
     assert splits[0] == "test" and set(splits[1:]) == {"val"}
@@ -308,7 +309,7 @@ def test_masked_actions_are_counted_per_episode(tmp_path):
 
 
 def test_every_registered_policy_but_the_oracle_gets_an_env_without_the_privileged_key():
-    from offbench.pipeline import _context
+    from offbench.context import build_context as _context
 
     cell = Cell("Faces-v0", "all-robot", protocol=TINY)
     for entry in algo_registry.entries():

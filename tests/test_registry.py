@@ -135,7 +135,7 @@ def test_privileged_in_process_registration_is_refused():
 def test_the_code_digest_finds_every_import_form_without_running_the_module(statement, tmp_path, monkeypatch):
     """Each form of import statement puts the helper in the digest, and reading them imports
     nothing (the helper would raise if it ran)."""
-    from offbench.registry import source_digest
+    from offbench.provenance import source_digest
 
     package = tmp_path / "formpkg"
     package.mkdir()
@@ -165,7 +165,7 @@ def test_in_process_registration():
 def test_the_code_digest_covers_the_modules_an_entry_imports_from_its_own_package(tmp_path, monkeypatch):
     """An edit to a helper module of an entry (imported at the top, or inside a function) makes
     its results stale; an edit to a module it does not import does not."""
-    from offbench.registry import source_digest
+    from offbench.provenance import source_digest
 
     package = tmp_path / "digestpkg"
     package.mkdir()
@@ -182,7 +182,7 @@ def test_the_code_digest_covers_the_modules_an_entry_imports_from_its_own_packag
     before = source_digest("digestpkg.entry")
     assert before is not None and source_digest("digestpkg.entry") == before
     for name, edit in (("unrelated.py", "Y = 4\n"), ("helper.py", "VALUE = 10\n"), ("lazy.py", "X = 20\n"),
-                       ("entry.py", files["entry.py"] + "# edited\n")):
+                       ("entry.py", files["entry.py"] + "Z = 0\n")):
         previous = source_digest("digestpkg.entry")
         (package / name).write_text(edit)
         changed = source_digest("digestpkg.entry") != previous
@@ -191,8 +191,63 @@ def test_the_code_digest_covers_the_modules_an_entry_imports_from_its_own_packag
     # Reading the imports runs none of the package's code.
     assert not [name for name in sys.modules if name.split(".")[0] == "digestpkg"]
     # A built-in learner's digest covers its shared networks and helpers.
-    from offbench.registry import _imported_modules, _source_file
+    from offbench.provenance import _imported_modules, _source_file
 
     path = _source_file("offbench.algorithms.a2c_lstm")
     imports = _imported_modules("offbench.algorithms.a2c_lstm", path, open(path, "rb").read())
-    assert {"offbench.algorithms.models", "offbench.algorithms.common", "offbench.registry"} <= imports
+    assert {"offbench.algorithms.models", "offbench.algorithms.common"} <= imports
+
+
+def test_the_code_digest_ignores_docstrings_comments_and_layout(tmp_path, monkeypatch):
+    """Editing a comment, a docstring or the layout never makes a result stale; editing code does,
+    a string that is not a docstring included."""
+    from offbench.provenance import source_digest
+
+    package = tmp_path / "notedpkg"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    entry = package / "entry.py"
+    original = 'def build(x):\n    """Build."""\n    return x + 1  # one more\n'
+    entry.write_text(original)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    before = source_digest("notedpkg.entry")
+    for same in (
+        '"""A module docstring."""\n\n' + original,
+        'def build(x):\n    """Build it: a longer docstring,\n    on two lines."""\n    return x + 1\n',
+        "# a comment above\ndef build( x ):\n\n    return (x\n            + 1)  # other words\n",
+    ):
+        entry.write_text(same)
+        assert source_digest("notedpkg.entry") == before, same
+    for different in (
+        'def build(x):\n    """Build."""\n    return x + 2\n',
+        'def build(x):\n    """Build."""\n    "not a docstring"\n    return x + 1\n',
+    ):
+        entry.write_text(different)
+        assert source_digest("notedpkg.entry") != before, different
+
+
+def test_an_entry_code_digest_covers_the_harness_modules_its_results_go_through(tmp_path, monkeypatch):
+    """A plugin's code digest covers the evaluation and the env core (which it never imports
+    itself), so that an edited evaluation makes every result stale."""
+    import offbench.provenance as provenance
+
+    package = tmp_path / "pluginpkg"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "entry.py").write_text("VALUE = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    covered = []
+    real = provenance._read_source
+
+    def spy(module, path):
+        covered.append(module)
+        return real(module, path)
+
+    monkeypatch.setattr(provenance, "_read_source", spy)
+    digest = provenance.code_digest("pluginpkg.entry")
+    assert digest is not None and digest != provenance.source_digest("pluginpkg.entry")
+    assert {"pluginpkg.entry", "offbench.context", "offbench.evaluation", "offbench.building", "offbench.options",
+            "offbench.envs.offload", "offbench.schema"} <= set(covered)
+    assert not {"offbench.cli", "offbench.report", "offbench.scores"} & set(covered)
+    # The built-ins' entries record the same kind of digest in their fingerprints.
+    assert algo_registry.source("all-robot").code_digest() == provenance.code_digest("offbench.baselines.heuristics")

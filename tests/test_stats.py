@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 import scipy.stats
 
-from offbench import stats
+from offbench import stat_tables, stats
 
 
 # ------------------------------------------------------------------ interquartile mean
@@ -167,7 +167,7 @@ def _runs() -> pd.DataFrame:
 
 
 def test_improvement_matrix_covers_every_ordered_pair():
-    matrix = stats.improvement_matrix(_runs(), order=["good", "bad", "twin"], reps=200, seed=0)
+    matrix = stat_tables.improvement_matrix(_runs(), order=["good", "bad", "twin"], reps=200, seed=0)
     assert len(matrix) == 6
     value = {(r.x, r.y): r.point for r in matrix.itertuples()}
     assert value[("good", "bad")] == 1.0 and value[("bad", "good")] == 0.0
@@ -176,7 +176,7 @@ def test_improvement_matrix_covers_every_ordered_pair():
 
 
 def test_aggregate_table_by_hand():
-    table = stats.aggregate_table(_runs(), by="algo", stratum="env", reps=300, seed=0).set_index("algo")
+    table = stat_tables.aggregate_table(_runs(), by="algo", stratum="env", reps=300, seed=0).set_index("algo")
     assert table.loc["good", "runs"] == 6 and table.loc["good", "strata"] == 2
     # Six runs: 0.80 0.81 0.82 0.90 0.91 0.92; the IQM keeps 0.81 (half), 0.82, 0.90, 0.91 (half).
     assert table.loc["good", "iqm"] == pytest.approx((0.5 * 0.81 + 0.82 + 0.90 + 0.5 * 0.91) / 3)
@@ -190,7 +190,7 @@ def test_run_scores_ignores_unscored_episodes():
         "env": "A", "algo": ["x"] * 5 + ["y"], "seed": [0, 0, 0, 1, 1, 0],
         "score": [0.2, np.nan, 0.4, 1.0, 0.0, np.nan],
     })
-    runs = stats.run_scores(episodes).set_index("run_id")
+    runs = stat_tables.run_scores(episodes).set_index("run_id")
     assert list(runs.index) == ["r1", "r2"]  # r3 has no scored episode
     assert runs.loc["r1", "score"] == pytest.approx(0.3) and runs.loc["r1", "episodes"] == 2
     assert runs.loc["r2", "score"] == pytest.approx(0.5)
@@ -198,7 +198,7 @@ def test_run_scores_ignores_unscored_episodes():
 
 # ---------------------------------------------------------------- performance profiles
 def test_run_score_profile_by_hand():
-    profile = stats.performance_profile([[0.2, 0.5, 0.9]], [0.0, 0.3, 0.5, 0.6, 1.0], reps=500, seed=0)
+    profile = stat_tables.performance_profile([[0.2, 0.5, 0.9]], [0.0, 0.3, 0.5, 0.6, 1.0], reps=500, seed=0)
     np.testing.assert_allclose(profile["point"], [1.0, 2 / 3, 1 / 3, 1 / 3, 0.0])  # strictly above tau
     assert (profile["low"] <= profile["point"]).all() and (profile["point"] <= profile["high"]).all()
     # Every run is above 0 and none above 1, in every resample: no band there.
@@ -208,10 +208,10 @@ def test_run_score_profile_by_hand():
 
 def test_episode_score_profile_and_equal_weight_strata():
     # One env, two runs: half of run 1's episodes and all of run 2's are above 0.5.
-    one = stats.performance_profile([[np.array([0.0, 1.0]), np.array([1.0, 1.0])]], [0.5], seed=0)
+    one = stat_tables.performance_profile([[np.array([0.0, 1.0]), np.array([1.0, 1.0])]], [0.5], seed=0)
     assert one["point"].iloc[0] == pytest.approx(0.75)
     # Env A (1 run, above) and env B (3 runs, below) weigh the same: 1/2, not the pooled 1/4.
-    two = stats.performance_profile([[1.0], [0.0, 0.0, 0.0]], [0.5], seed=0)
+    two = stat_tables.performance_profile([[1.0], [0.0, 0.0, 0.0]], [0.5], seed=0)
     assert two["point"].iloc[0] == pytest.approx(0.5)
     assert two["low"].iloc[0] == two["high"].iloc[0] == 0.5
 
@@ -221,7 +221,7 @@ def test_performance_profiles_from_a_tidy_frame():
         "run_id": ["a0", "a0", "a1", "a1", "b0", "b0"], "env": "E", "algo": ["a"] * 4 + ["b"] * 2,
         "score": [0.0, 1.0, 1.0, 1.0, 0.2, np.nan],
     })
-    profiles = stats.performance_profiles(episodes, [0.1, 0.5], reps=100, seed=0)
+    profiles = stat_tables.performance_profiles(episodes, [0.1, 0.5], reps=100, seed=0)
     point = {(r.algo, r.tau): r.point for r in profiles.itertuples()}
     assert point[("a", 0.5)] == pytest.approx(0.75)
     assert point[("b", 0.1)] == 1.0 and point[("b", 0.5)] == 0.0
@@ -236,10 +236,10 @@ def test_same_seed_same_numbers():
     x, y = scores[:, 0], scores[:, 1]
     assert stats.probability_of_improvement_interval(x, y, reps=300, seed=2) == \
         stats.probability_of_improvement_interval(x, y, reps=300, seed=2)
-    profile = stats.performance_profile([list(x)], [0.2, 0.5], reps=300, seed=4)
-    pd.testing.assert_frame_equal(profile, stats.performance_profile([list(x)], [0.2, 0.5], reps=300, seed=4))
-    table = stats.aggregate_table(_runs(), reps=200, seed=9)
-    pd.testing.assert_frame_equal(table, stats.aggregate_table(_runs(), reps=200, seed=9))
+    profile = stat_tables.performance_profile([list(x)], [0.2, 0.5], reps=300, seed=4)
+    pd.testing.assert_frame_equal(profile, stat_tables.performance_profile([list(x)], [0.2, 0.5], reps=300, seed=4))
+    table = stat_tables.aggregate_table(_runs(), reps=200, seed=9)
+    pd.testing.assert_frame_equal(table, stat_tables.aggregate_table(_runs(), reps=200, seed=9))
 
 
 def test_generators_are_accepted_and_derived_streams_are_stable():

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from offbench import stats
+from offbench import stat_tables, stats
 from offbench.results import Results
 from offbench.scores import (
     BLOCK_KEYS,
@@ -197,7 +197,7 @@ def _block(results: Results, key: tuple[str, str, str], scored: pd.DataFrame, ru
     table = summary[(summary["env_id"] == env_id) & (summary["env_config"] == env_config)
                     & (summary["protocol"] == protocol)].reset_index(drop=True)
     order = list(table["algo"])
-    poi = stats.improvement_matrix(
+    poi = stat_tables.improvement_matrix(
         block_runs, by="algo", stratum="block", value="score", order=[a for a in order if a in set(block_runs["algo"])],
         reps=reps, confidence=CONFIDENCE, seed=int_seed(seed, "poi", label),
     )

@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-__all__ = ["TRAIN_FILE", "SeedCurve", "read_curve", "aggregate_curves", "learning_curves"]
+from offbench.errors import one_line
+from offbench.schema import TRAIN_COLUMNS, TRAIN_FILE
 
-TRAIN_FILE = "train.csv"
-_COLUMNS = ("frames", "mean_return")
+__all__ = ["TRAIN_FILE", "SeedCurve", "read_curve", "aggregate_curves", "learning_curves"]
 
 
 @dataclass(frozen=True)
@@ -35,11 +35,11 @@ def read_curve(path: Path, seed: int) -> SeedCurve | str:
     try:
         curve = pd.read_csv(path)
     except (OSError, ValueError, pd.errors.ParserError) as exc:
-        return f"{path} cannot be read ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
-    missing = [c for c in _COLUMNS if c not in curve]
+        return f"{path} cannot be read ({one_line(exc, kind=False)})"
+    missing = [c for c in TRAIN_COLUMNS if c not in curve]
     if missing:
         return f"{path} lacks column(s) {', '.join(missing)}"
-    curve = curve[list(_COLUMNS)].apply(pd.to_numeric, errors="coerce")
+    curve = curve[list(TRAIN_COLUMNS)].apply(pd.to_numeric, errors="coerce")
     curve = curve[np.isfinite(curve["frames"])].sort_values("frames", kind="stable")
     # Batches where no episode ended carry the last value; before the first one there is none.
     curve["mean_return"] = curve["mean_return"].replace([np.inf, -np.inf], np.nan).ffill()

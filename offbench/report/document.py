@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from offbench.results import versions
+from offbench.errors import first_line
+from offbench.provenance import versions
 from offbench.report.analysis import CONFIDENCE, Analysis, BlockResult, CapacitySweep
 from offbench.report.render import Block, Table
 
@@ -214,7 +215,7 @@ def _left_out(analysis: Analysis) -> list[Block]:
         return [("h2", "Left out"), ("p", NOTHING_LEFT_OUT)]
     items = []
     for run in results.failed:
-        error = (str(run.get("error") or "").strip().splitlines() or ["no error recorded"])[0]
+        error = first_line(run.get("error"), "no error recorded")
         items.append(f"failed run `{run.get('run_id', '?')}`: {error}")
     for path, reason in results.ignored:
         try:

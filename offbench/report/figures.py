@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from offbench import stats
+from offbench import stat_tables, stats
 from offbench.report.analysis import CONFIDENCE, BlockResult, CapacitySweep, Figure, int_seed
 from offbench.report.loading import ReportError
 
@@ -192,7 +192,7 @@ class Plots:
     def profile(self, block: BlockResult) -> Figure:
         """The performance profile of episode scores per policy, with bands over runs."""
         taus = _profile_taus(block.episodes["score"])
-        profiles = stats.performance_profiles(
+        profiles = stat_tables.performance_profiles(
             block.episodes, taus, by="algo", stratum="block", run="run_id", value="score", reps=self.reps,
             confidence=CONFIDENCE, seed=int_seed(self.seed, "profile", block.label),
         )

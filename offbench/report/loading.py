@@ -9,15 +9,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from offbench.results import RUN_FILE, EPISODES_FILE, Results, ResultsError, load_results
+from offbench.results import Results, ResultsError, load_results
+from offbench.schema import EPISODES_FILE, REPORT_COLUMNS, RUN_FILE
 
 __all__ = ["ReportError", "REQUIRED_COLUMNS", "load", "check_out_dir"]
 
-#: Episode columns the report reads.
-REQUIRED_COLUMNS = (
-    "run_id", "env_id", "algo", "seed", "trace_id", "budget_frac", "trial",
-    "return", "loss_term", "cost_term", "cloud_queries", "accuracy",
-)
+#: Episode columns the report reads (:data:`offbench.schema.REPORT_COLUMNS`).
+REQUIRED_COLUMNS = REPORT_COLUMNS
 
 
 class ReportError(ResultsError):

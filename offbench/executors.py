@@ -1,0 +1,269 @@
+"""Executors: where the cells of a grid run, behind one interface.
+
+An :class:`Executor` takes the cells of a grid and a *runner* (a module-level function that runs
+one cell into the results directory and returns its outcome, :func:`offbench.pipeline.run_item`)
+and reports every outcome as it completes. Results never depend on the executor: each cell seeds
+everything it uses from its own seed and writes its run directory itself.
+
+* :class:`LocalExecutor`: this process (one worker, with progress bars), or local worker
+  processes that start the longest cells first.
+* :class:`RayExecutor`: one Ray task (one CPU) per cell, on a local Ray started for the run or on
+  an existing cluster (then the results directory must be a path every node can see; see
+  docs/cluster.md). Ray is the optional ``ray`` extra, imported only when this executor runs.
+
+A worker that dies (killed, or a plugin that exits its process) fails only its own cell, with the
+reason; the other cells go on.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Protocol
+
+from offbench.cells import Cell, CellOutcome, CheckedCell, cell_of
+
+__all__ = [
+    "Executor",
+    "LocalExecutor",
+    "RayExecutor",
+    "EXECUTORS",
+    "make_executor",
+    "require_ray",
+    "RayUnavailableError",
+    "quiet_torchrl",
+]
+
+#: ``runner(item, out_dir, resume, progress)``: runs one cell (or checked cell) and returns its outcome.
+Runner = Callable[..., CellOutcome]
+#: Called with each outcome as it completes.
+OnDone = Callable[[CellOutcome], None]
+
+
+class Executor(Protocol):
+    """Runs cells and reports each outcome as it completes."""
+
+    def run(
+        self,
+        items: Sequence[Cell | CheckedCell],
+        out: Path,
+        runner: Runner,
+        *,
+        resume: bool,
+        order: Sequence[int],
+        on_done: OnDone | None = None,
+    ) -> dict[int, CellOutcome]:
+        """Run every item and return the outcomes by position.
+
+        Args:
+            items: the cells (checked ones carry their fingerprint).
+            out: the results directory.
+            runner: a module-level function (workers import it by name) that runs one item.
+            resume: skip cells already finished and unchanged.
+            order: positions of ``items`` in the order to start them (where several run at once).
+            on_done: called with each outcome as it completes.
+        """
+        ...
+
+
+def quiet_torchrl() -> None:
+    """Keep TorchRL's INFO lines (e.g. "Initialized LazyTensorStorage") out of a run's output,
+    unless the user chose a level with TorchRL's own ``RL_LOGGING_LEVEL``."""
+    if "RL_LOGGING_LEVEL" not in os.environ:
+        logging.getLogger("torchrl").setLevel(logging.WARNING)
+
+
+# ---------------------------------------------------------------------------- local
+@dataclass
+class LocalExecutor:
+    """Cells in this process (``workers=1``), or in local worker processes.
+
+    Attributes:
+        workers: worker processes; 1 runs every cell here, in the grid's order.
+        progress: let training show progress bars (in this process only).
+    """
+
+    workers: int = 1
+    progress: bool = False
+
+    def run(
+        self,
+        items: Sequence[Cell | CheckedCell],
+        out: Path,
+        runner: Runner,
+        *,
+        resume: bool,
+        order: Sequence[int],
+        on_done: OnDone | None = None,
+    ) -> dict[int, CellOutcome]:
+        """See :meth:`Executor.run`."""
+        outcomes: dict[int, CellOutcome] = {}
+        if self.workers <= 1 or len(items) <= 1:
+            for i, item in enumerate(items):
+                outcomes[i] = runner(item, out, resume, self.progress)
+                if on_done:
+                    on_done(outcomes[i])
+            return outcomes
+        pool = ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=get_context("spawn"), initializer=_worker_start,
+            initargs=(os.getpid(),),
+        )
+        try:
+            futures = {pool.submit(runner, items[i], str(out), resume): i for i in order}
+            for future in as_completed(futures):
+                i = futures[future]
+                try:
+                    outcomes[i] = future.result()
+                except Exception as exc:  # a worker that died (e.g. killed) takes its cells with it
+                    cell = cell_of(items[i])
+                    outcomes[i] = CellOutcome(
+                        cell, "failed", out / cell.run_id,
+                        error=f"not finished: a worker process died ({type(exc).__name__}); rerun to resume",
+                    )
+                if on_done:
+                    on_done(outcomes[i])
+        except BaseException:  # KeyboardInterrupt, SystemExit from SIGTERM, a failing callback
+            _stop_pool(pool)
+            raise
+        pool.shutdown(wait=True)
+        return outcomes
+
+
+def _worker_start(parent: int) -> None:
+    """Initialiser of local worker processes: end the worker when the run that started it is gone.
+
+    A run stopped by SIGKILL or SIGTERM cannot tell its pool to stop, and a worker would go on
+    training (minutes of CPU) for nobody. A daemon thread checks every second that the worker's
+    parent is still the run, and exits the worker otherwise. Finished cells are already published;
+    the cell in progress stays in staging and is rerun by the next run.
+    """
+    quiet_torchrl()
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(143)
+
+    threading.Thread(target=watch, name="offbench-parent-watch", daemon=True).start()
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop a pool now (the run was interrupted): cancel queued cells, end running workers."""
+    processes = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout=10)
+
+
+# ------------------------------------------------------------------------------ ray
+class RayUnavailableError(ImportError):
+    """Ray is not installed (the message names the extra to install)."""
+
+
+def require_ray() -> Any:
+    """The ``ray`` module.
+
+    Raises:
+        RayUnavailableError: if Ray is not installed, naming the extra that installs it.
+    """
+    try:
+        # Imported here: Ray is an optional extra, needed only by the Ray executor.
+        import ray
+    except ImportError:
+        raise RayUnavailableError(
+            "--executor ray needs Ray: install offbench's ray extra (pip install -e \".[ray]\")"
+        ) from None
+    return ray
+
+
+@dataclass
+class RayExecutor:
+    """Every cell as a Ray task (one CPU), on a local Ray started for the run or on a cluster.
+
+    Attributes:
+        workers: CPUs of the local Ray started when ``address`` is None.
+        address: an existing cluster (``"auto"`` finds the one ``ray start --head`` started, or
+            ``"host:port"``); None starts a local Ray for the run.
+    """
+
+    workers: int = 1
+    address: str | None = None
+
+    def run(
+        self,
+        items: Sequence[Cell | CheckedCell],
+        out: Path,
+        runner: Runner,
+        *,
+        resume: bool,
+        order: Sequence[int],
+        on_done: OnDone | None = None,
+    ) -> dict[int, CellOutcome]:
+        """See :meth:`Executor.run`."""
+        ray = require_ray()
+        started_here = not ray.is_initialized()
+        if started_here:
+            options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+            if self.address is None:
+                options["num_cpus"] = max(1, int(self.workers))
+            else:
+                options["address"] = self.address
+            ray.init(**options)
+        try:
+            remote = ray.remote(num_cpus=1, max_retries=0)(runner)
+            pending = {remote.remote(items[i], str(out), resume): i for i in order}
+            outcomes: dict[int, CellOutcome] = {}
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                ref = done[0]
+                i = pending.pop(ref)
+                try:
+                    outcomes[i] = ray.get(ref)
+                except Exception as exc:  # the task raised, or its worker died
+                    cell = cell_of(items[i])
+                    outcomes[i] = CellOutcome(cell, "failed", out / cell.run_id, error=_ray_error(exc))
+                if on_done:
+                    on_done(outcomes[i])
+            return outcomes
+        finally:
+            if started_here:
+                ray.shutdown()
+
+
+def _ray_error(exc: BaseException) -> str:
+    """The one-line error of a Ray task that raised or whose worker died."""
+    reason = type(exc).__name__
+    if "WorkerCrashed" in reason or "ActorDied" in reason or "NodeDied" in reason:
+        return f"not finished: its Ray worker died ({reason}); rerun to resume"
+    # A task error's text is the remote traceback: its last line names the exception.
+    lines = str(getattr(exc, "cause", None) or exc).strip().splitlines()
+    return f"Ray task failed: {lines[-1] if lines else reason}"
+
+
+# ------------------------------------------------------------------------ choosing
+#: Where cells run: this process or local worker processes ("local"), or Ray tasks ("ray").
+EXECUTORS = ("local", "ray")
+
+
+def make_executor(name: str, *, workers: int = 1, address: str | None = None, progress: bool = False) -> Executor:
+    """The executor called ``name`` (one of :data:`EXECUTORS`).
+
+    Raises:
+        ValueError: for an unknown name.
+    """
+    if name == "local":
+        return LocalExecutor(workers=workers, progress=progress)
+    if name == "ray":
+        return RayExecutor(workers=workers, address=address)
+    raise ValueError(f"unknown executor {name!r}; choose one of {', '.join(EXECUTORS)}")
