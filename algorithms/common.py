@@ -26,6 +26,7 @@ from torchrl.modules.utils import get_primers_from_module
 
 from offbench.atomic import atomic_write
 from offbench.options import Option
+from offbench.schema import TRAIN_FILE, WEIGHTS_FILE
 
 __all__ = [
     "WEIGHTS_FILE",
@@ -45,8 +46,6 @@ __all__ = [
     "weights_loader",
 ]
 
-WEIGHTS_FILE = "policy.pt"
-TRAIN_FILE = "train.csv"
 #: Version of the layout of ``policy.pt``; a file with another version is refused.
 WEIGHTS_FORMAT = 1
 

@@ -15,8 +15,9 @@ import sys
 import threading
 import time
 import tomllib
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from offbench.errors import user_message
 from offbench.schema import RUN_FILE, WEIGHTS_FILE

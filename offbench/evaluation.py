@@ -9,8 +9,9 @@ the env's ``"info"`` accounting is summed per episode into one row each.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pandas as pd
