@@ -26,7 +26,7 @@ from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import A2CLoss
 from torchrl.objectives.value import GAE
 
-from offbench.registry import AlgoEntry, BuildContext
+from offbench.contract import AlgoEntry, BuildContext
 from offbench.algorithms.common import (
     TrainLog,
     env_minibatches,

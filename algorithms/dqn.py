@@ -21,7 +21,7 @@ from torchrl.envs import RewardSum, TransformedEnv
 from torchrl.modules import EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, SoftUpdate
 
-from offbench.registry import AlgoEntry, BuildContext
+from offbench.contract import AlgoEntry, BuildContext
 from offbench.algorithms.common import (
     TrainLog,
     frames_budget,

@@ -19,7 +19,7 @@ from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from offbench.registry import AlgoEntry, BuildContext
+from offbench.contract import AlgoEntry, BuildContext
 from offbench.algorithms.common import (
     TrainLog,
     env_minibatches,

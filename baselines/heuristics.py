@@ -15,8 +15,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from offbench.contract import AlgoEntry, BuildContext
 from offbench.options import Option
-from offbench.registry import AlgoEntry, BuildContext
 
 __all__ = [
     "HeuristicPolicy",

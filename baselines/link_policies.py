@@ -28,8 +28,8 @@ from typing import Any
 
 import torch
 
+from offbench.contract import AlgoEntry, BuildContext
 from offbench.options import Option
-from offbench.registry import AlgoEntry, BuildContext
 from offbench.baselines.heuristics import QUERY_CLOUD, QUERY_ROBOT, REUSE_CLOUD, REUSE_ROBOT, HeuristicPolicy, sweep_on_validation
 
 __all__ = [

@@ -16,7 +16,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from offbench.envs.network import FixedBudget
-from offbench.registry import AlgoEntry
+from offbench.contract import AlgoEntry
 from offbench.baselines.oracle_dp import solve_oracle
 
 __all__ = ["OraclePolicy", "ORACLE"]

@@ -30,7 +30,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from offbench.registry import SPLITS
+from offbench.contract import SPLITS
 
 from offbench.atomic import atomic_write
 
