@@ -25,6 +25,7 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.modules.utils import get_primers_from_module
 
 from offbench.atomic import atomic_write
+from offbench.errors import one_line
 from offbench.options import Option
 from offbench.schema import TRAIN_FILE, WEIGHTS_FILE
 
@@ -334,7 +335,7 @@ def load_weights(module: nn.Module, run_dir: str | Path, algo: str) -> dict[str,
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many kinds for a torn or foreign file
-        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+        reason = one_line(exc, kind=False)[:160]
         raise WeightsFileError(f"{path} is truncated or not a weights file ({reason})") from None
     required = {"format", "algo", "digest", "state_dict"}
     if not isinstance(payload, dict) or not required <= set(payload):

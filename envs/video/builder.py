@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from offbench.envs.video.clips import DEFAULT_CLIPS, Clip, ClipNotFound, resolve_clip
+from offbench.errors import one_line
 
 # The CLI builds its parser with register_cli on every command; numpy, pandas and torch are
 # imported only when a build runs.
@@ -183,7 +184,7 @@ def build_video_bank(
 
         models = models or default_models()
     except ImportError as exc:
-        raise VideoBuildError(str(exc).splitlines()[0]) from None
+        raise VideoBuildError(one_line(exc, kind=False)) from None
 
     tables, seconds, fps = [], {}, {}
     for clip in clips:
