@@ -111,6 +111,10 @@ def _without_docstrings(tree: ast.Module) -> ast.Module:
     return tree
 
 
+def _dump(tree: ast.Module) -> bytes:
+    return ast.dump(_without_docstrings(tree), include_attributes=False).encode()
+
+
 def normalised_source(source: bytes) -> bytes:
     """The code of a source file without its docstrings, comments and layout: a dump of its
     syntax tree without positions. A file Python cannot parse counts as its bytes."""
@@ -118,7 +122,7 @@ def normalised_source(source: bytes) -> bytes:
         tree = ast.parse(source)
     except (SyntaxError, ValueError):
         return source
-    return ast.dump(_without_docstrings(tree), include_attributes=False).encode()
+    return _dump(tree)
 
 
 def _imports_of(module: str, path: str, tree: ast.AST) -> set[str]:
@@ -170,7 +174,7 @@ def _read_source(module: str, path: str) -> tuple[bytes, frozenset[str]] | None:
             parsed = (source, frozenset())
         else:
             imports = frozenset(_imports_of(module, path, tree))
-            parsed = (ast.dump(_without_docstrings(tree), include_attributes=False).encode(), imports)
+            parsed = (_dump(tree), imports)
         _PARSED[key] = parsed
     return parsed
 

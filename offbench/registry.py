@@ -1,4 +1,8 @@
-"""Registries of envs and algorithms, filled from entry points.
+"""Registries of envs and algorithms, filled from entry points: the loader.
+
+The entries themselves (:class:`~offbench.contract.EnvEntry`, :class:`~offbench.contract.AlgoEntry`)
+are the plugin contract of :mod:`offbench.contract`; the digests of their code that resume
+compares are :mod:`offbench.provenance`'s.
 
 Built-ins and plugins register the same way: a distribution declares an entry point in the group
 ``offbench.envs`` (an :class:`EnvEntry`) or ``offbench.algorithms`` (an :class:`AlgoEntry`), named
