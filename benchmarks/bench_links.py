@@ -21,7 +21,7 @@ import torch
 from timing import best_of, load_average
 
 from offbench.envs.links import make_link, mathis_throughput_mbps, stream_figures
-from offbench.envs.network import InstantLink
+from offbench.envs.links.interface import InstantLink
 from offbench.threads import torch_threads
 
 SCAN_BYTES = 426_000.0

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from offbench.envs.network import LOST, Link, LinkPlan
+from offbench.envs.links.interface import LOST, Link, LinkPlan
 
 __all__ = ["DelayedLink", "keyed_uniforms"]
 

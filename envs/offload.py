@@ -3,7 +3,7 @@
 :class:`OffloadEnv` is a TorchRL ``EnvBase`` with ``batch_size=[num_envs]``: pure torch, every step
 a handful of vectorised ops over the batch. Scenarios differ only in what they feed it: a
 :class:`~offbench.envs.traces.TraceBank`, a :class:`~offbench.envs.rewards.RewardModel`, a budget
-model and a :class:`~offbench.envs.network.Link` (see :mod:`offbench.envs.network`) and a protocol.
+model and a :class:`~offbench.envs.links.interface.Link` (see :mod:`offbench.envs.links`) and a protocol.
 The exact dynamics are in ``docs/dynamics.md``.
 
 A cloud query is a request: it uploads the step's payload, and the link's plan of the episode
@@ -22,7 +22,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from offbench.envs.network import LOST, BudgetModel, FixedBudget, InstantLink, Link, LinkPlan, LinkPlanError
+from offbench.envs.budget import BudgetModel, FixedBudget
+from offbench.envs.links.interface import LOST, InstantLink, Link, LinkPlan, LinkPlanError
 from offbench.envs.rewards import NO_PREDICTION, RewardModel, reward_preset
 from offbench.envs.traces import TraceBank
 
@@ -115,7 +116,7 @@ class OffloadEnv(EnvBase):
         if initial_cloud_label and protocol != "staged":
             raise ValueError("initial_cloud_label is a quirk of the staged protocol only")
         if link is not None and not isinstance(link, Link):
-            raise ValueError(f"link must be an offbench.envs.network.Link, got {type(link).__name__}")
+            raise ValueError(f"link must be an offbench.envs.links.Link, got {type(link).__name__}")
         if payload_bytes is not None:
             if bank.payload_bytes is not None:
                 raise ValueError("the bank has per-step payload_bytes; do not also give a constant payload_bytes")

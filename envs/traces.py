@@ -16,11 +16,13 @@ fingerprints a bank's content (for resuming a run on the same traces).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import re
 import warnings
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +43,10 @@ __all__ = [
     "SPLITS",
     "SPLIT_PLACEHOLDER",
     "check_trace_path",
+    "check_trace_file",
     "load_split_traces",
+    "read_traces",
+    "recorded_split_rows",
 ]
 
 #: Key of the JSON blob offbench stores in a traces file's Parquet schema metadata.
@@ -168,6 +173,26 @@ class TraceBank:
     def num_traces(self) -> int:
         """Number of traces ``N``."""
         return int(self.label.shape[0])
+
+    def select(self, rows: torch.Tensor) -> TraceBank:
+        """The bank restricted to ``rows`` (in that order), with their trace ids and the provenance.
+
+        Args:
+            rows: ``[M]`` row indices (not trace ids).
+
+        Returns:
+            A new bank of ``M`` traces.
+        """
+        rows = torch.as_tensor(rows, dtype=torch.int64)
+        tensors = {
+            name: getattr(self, name)[rows]
+            for name in ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features", "trace_ids")
+        }
+        optional = {
+            name: None if getattr(self, name) is None else getattr(self, name)[rows]
+            for name in ("embedding", "payload_bytes")
+        }
+        return replace(self, provenance=dict(self.provenance), **tensors, **optional)
 
     @property
     def horizon(self) -> int:
@@ -464,14 +489,78 @@ def check_trace_path(path: str | Path) -> str:
     return text
 
 
-def load_split_traces(path: str | Path, split: str) -> TraceBank:
-    """Read the traces a scenario replays on ``split``.
+def check_trace_file(path: str | Path) -> str:
+    """:func:`check_trace_path`, and a path without ``{split}`` must be an existing file.
 
-    A ``{split}`` placeholder in the path selects one file per split (``traces_{split}.parquet``
-    reads ``traces_val.parquet`` for ``split="val"``); it is substituted as plain text, never with
-    ``str.format``. A path without it is one file for every split: the test split reads it, and
-    the train and val splits replay the same traces with a warning, since tuning or training on
-    them would then touch the test traces.
+    The validator of every scenario's ``traces`` option, so that a mistyped file name stops a run
+    before any work starts. A path with ``{split}`` names one file per split; each is checked when
+    its split is read.
+
+    Raises:
+        TraceFileError: for a placeholder other than ``{split}``, or a missing file.
+    """
+    text = check_trace_path(path)
+    if SPLIT_PLACEHOLDER not in text and not Path(text).is_file():
+        raise TraceFileError(f"traces file not found: {text}")
+    return text
+
+
+@functools.lru_cache(maxsize=8)
+def _read_cached(path: str, mtime_ns: int, size: int) -> TraceBank:
+    # Keyed on the file's modification time and size, so an edited file is read again.
+    return TraceBank.from_parquet(path)
+
+
+def read_traces(path: str | Path) -> TraceBank:
+    """Read a traces file; files are cached per process on their path, size and modification time.
+
+    The returned bank is shared between callers: do not modify its tensors in place.
+
+    Raises:
+        TraceFileError: if the file is missing or does not hold valid traces.
+    """
+    path = Path(path)
+    try:
+        stat = path.stat()
+    except OSError:
+        return TraceBank.from_parquet(path)  # raises TraceFileError naming the file
+    return _read_cached(str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+
+
+def recorded_split_rows(bank: TraceBank, split: str) -> torch.Tensor:
+    """Rows of ``bank`` that belong to ``split`` according to its provenance (key ``"splits"``:
+    ``{split: [trace ids]}``, as a bank built for several splits records).
+
+    Raises:
+        ValueError: if the bank records no split assignment, ``split`` has no traces, or the
+            assignment names a trace id the bank lacks.
+    """
+    assignment = bank.provenance.get("splits")
+    if not isinstance(assignment, Mapping):
+        raise ValueError("this trace bank records no split assignment (provenance 'splits')")
+    ids = assignment.get(split)
+    if not ids:
+        raise ValueError(f"this trace bank has no {split!r} traces")
+    position = {int(t): i for i, t in enumerate(bank.trace_ids.tolist())}
+    missing = [t for t in ids if int(t) not in position]
+    if missing:
+        raise ValueError(f"the {split!r} split names trace ids the bank lacks, e.g. {missing[0]}")
+    return torch.tensor([position[int(t)] for t in ids], dtype=torch.int64)
+
+
+def load_split_traces(path: str | Path, split: str) -> TraceBank:
+    """Read the traces a scenario replays on ``split``: the one loader of every scenario.
+
+    * A ``{split}`` placeholder in the path selects one file per split (``traces_{split}.parquet``
+      reads ``traces_val.parquet`` for ``split="val"``); it is substituted as plain text, never
+      with ``str.format``, and any other ``{...}`` is an error.
+    * A file without it that records which of its traces belong to which split (provenance
+      ``"splits"``, as a recorded-video bank does) gives that split's traces.
+    * Any other file is one file for every split: the test split reads it, and the train and val
+      splits replay the same traces with a warning, since tuning or training on them would then
+      touch the test traces.
+
+    Files are read through :func:`read_traces` (cached per process).
 
     Args:
         path: the traces file (``offbench traces export`` format), with or without ``{split}``.
@@ -481,7 +570,7 @@ def load_split_traces(path: str | Path, split: str) -> TraceBank:
         The bank (see :meth:`TraceBank.from_parquet` for what is checked).
 
     Raises:
-        ValueError: for an unknown split.
+        ValueError: for an unknown split, or a split the file's split record does not have.
         TraceFileError: for a placeholder other than ``{split}``, or a file that is missing or
             does not hold valid traces.
     """
@@ -489,7 +578,10 @@ def load_split_traces(path: str | Path, split: str) -> TraceBank:
         raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
     text = check_trace_path(path)
     if SPLIT_PLACEHOLDER in text:
-        return TraceBank.from_parquet(text.replace(SPLIT_PLACEHOLDER, split))
+        return read_traces(text.replace(SPLIT_PLACEHOLDER, split))
+    bank = read_traces(text)
+    if isinstance(bank.provenance.get("splits"), Mapping):
+        return bank.select(recorded_split_rows(bank, split))
     if split != "test":
         warnings.warn(
             f"traces={text!r} has no '{SPLIT_PLACEHOLDER}' placeholder, so the {split} split replays the "
@@ -497,4 +589,4 @@ def load_split_traces(path: str | Path, split: str) -> TraceBank:
             "keep tuning and training off the test traces",
             stacklevel=3,
         )
-    return TraceBank.from_parquet(text)
+    return bank

@@ -19,11 +19,20 @@ from __future__ import annotations
 
 import difflib
 import math
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["Option", "OptionError", "KINDS", "validate_options", "infer_options", "check_value"]
+__all__ = [
+    "Option",
+    "OptionError",
+    "DeprecatedSpellingWarning",
+    "KINDS",
+    "validate_options",
+    "infer_options",
+    "check_value",
+]
 
 #: The kinds of value an option can hold. ``list[...]`` kinds hold a list (or tuple) of that kind.
 KINDS = (
@@ -42,6 +51,14 @@ KINDS = (
 
 class OptionError(ValueError):
     """An option value that does not fit its declaration (the message names both)."""
+
+
+class DeprecatedSpellingWarning(FutureWarning):
+    """An option value given in an old spelling that still works (the message names the new one).
+
+    A ``FutureWarning``, not a ``DeprecationWarning``, so that the command line shows it: the
+    spellings are part of the published interface that users type.
+    """
 
 
 @dataclass(frozen=True)
@@ -66,6 +83,9 @@ class Option:
         validator: ``validator(value) -> value`` runs after the kind and range checks, for rules
             they cannot say (a link model's parameters, a path's placeholders); it returns the
             normalised value or raises ``ValueError`` with a message naming the problem.
+        aliases: old spellings of string choices that still work, ``{old: new}`` (given as a
+            mapping, stored as sorted pairs): an old spelling is replaced by the new one with a
+            one-line :class:`DeprecatedSpellingWarning`.
     """
 
     kind: str
@@ -82,12 +102,19 @@ class Option:
     min_length: int = 1
     unique: bool = False
     validator: Callable[[Any], Any] | None = field(default=None, compare=False)
+    aliases: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise ValueError(f"unknown option kind {self.kind!r}; choose one of {', '.join(KINDS)}")
         if self.choices is not None:
             object.__setattr__(self, "choices", tuple(self.choices))
+        pairs = self.aliases.items() if isinstance(self.aliases, Mapping) else self.aliases
+        aliases = tuple(sorted((str(old), str(new)) for old, new in pairs))
+        for old, new in aliases:
+            if self.choices is None or new not in self.choices or old in self.choices:
+                raise ValueError(f"alias {old!r} -> {new!r} must map a spelling outside the choices to one of them")
+        object.__setattr__(self, "aliases", aliases)
 
     @property
     def element_kind(self) -> str | None:
@@ -182,6 +209,15 @@ class Option:
                 raise bad()
             if not value.strip():
                 raise OptionError(f"option {name!r} must not be empty")
+            renamed = dict(self.aliases).get(value)
+            if renamed is not None:
+                warnings.warn(
+                    f"option {name!r}: {value!r} is the old spelling of {renamed!r} (same behaviour); "
+                    f"write {name}={renamed}",
+                    DeprecatedSpellingWarning,
+                    stacklevel=2,
+                )
+                value = renamed
             if self.choices is not None and value not in self.choices:
                 close = difflib.get_close_matches(value, [str(c) for c in self.choices], n=3, cutoff=0.4)
                 hint = f"; did you mean {', '.join(close)}?" if close else ""

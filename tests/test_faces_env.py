@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import warnings
 
@@ -15,14 +16,15 @@ from offbench.envs.faces import (
     FACES_STAGED_V0,
     FACES_V0,
     FaceDataConfig,
+    FacesConfig,
     generate_face_embeddings,
     make_faces,
 )
 from offbench.envs.traces import TraceFileError
 from offbench.options import OptionError, validate_options
 
-# Set by offbench for every env (num_envs, seed, split) or fixed by each entry (protocol, env_id).
-_NOT_OPTIONS = {"num_envs", "seed", "split", "protocol", "env_id"}
+# Set by offbench for every env (num_envs, seed, split, privileged), never options.
+_NOT_OPTIONS = {"num_envs", "seed", "split", "privileged"}
 
 
 @pytest.mark.parametrize("env_id", offbench.list_envs())
@@ -65,22 +67,34 @@ def test_user_embeddings_file(tmp_path):
 
 
 # ------------------------------------------------------------------------------------- options
-def test_every_keyword_of_make_faces_is_declared_and_nothing_else():
-    keywords = set(inspect.signature(make_faces).parameters) - _NOT_OPTIONS
-    assert set(FACES_OPTIONS) == keywords
+def test_every_field_of_the_config_is_declared_and_nothing_else():
+    fields = {f.name for f in dataclasses.fields(FacesConfig)}
+    assert set(FACES_OPTIONS) == fields
     for entry in (FACES_V0, FACES_STAGED_V0):
         # What the registered maker takes is exactly what is declared.
-        taken = set(inspect.signature(entry.make).parameters) - {"num_envs", "seed", "split"}
-        assert set(entry.options) == taken, entry.id
+        taken = set(inspect.signature(entry.make).parameters) - _NOT_OPTIONS
+        assert set(entry.options) == taken == fields, entry.id
+    # The defaults the streams are generated with are the config's (written once).
+    assert FacesConfig().horizon == 80 and FacesConfig().segment_mean == 7.0
+    assert FacesConfig().p_seen == 0.6 and FacesConfig().refresh_every == 3
 
 
-def test_declared_defaults_are_make_faces_defaults():
-    parameters = inspect.signature(make_faces).parameters
+def test_declared_defaults_are_the_config_defaults():
+    defaults = FacesConfig()
     for name, option in FACES_OPTIONS.items():
-        assert option.default == parameters[name].default, name
+        assert option.default == getattr(defaults, name), name
         assert option.doc and "\n" not in option.doc, name
         # Every default is itself a valid value of its declaration.
         option.check(name, option.default)
+
+
+def test_make_faces_is_the_registered_maker_with_a_protocol():
+    direct = make_faces(protocol="staged", num_traces=3, seed=2)
+    registered = offbench.make_env("Faces-Staged-v0", num_traces=3, seed=2)
+    assert direct.env_id == "Faces-Staged-v0" and direct.protocol == "staged"
+    assert direct.bank.digest() == registered.bank.digest()
+    with pytest.raises(OptionError, match="Faces-v0: option 'horizon'"):
+        make_faces(horizon=0)
 
 
 @pytest.mark.parametrize(
@@ -100,13 +114,12 @@ def test_declared_defaults_are_make_faces_defaults():
         ("segment_mean", -1.0, ">= 0"),
         ("p_seen", 1.5, r"\[0, 1\]"),
         ("refresh_every", 0, ">= 1"),
-        ("cloud", "human", "oracle, svm-all"),
+        ("cloud", "human", "ground-truth, svm-all"),
         ("data_seed", -1, ">= 0"),
         ("embeddings", "faces_{split}.parquet", "one embeddings file holds every split"),
         ("embeddings", "faces_{name}.parquet", "placeholder {name}"),
         ("traces", "traces_{splt}.parquet", "placeholder {splt}"),
         ("traces", "traces_{split.__class__}.parquet", "placeholder"),
-        ("privileged", "yes", "true or false"),
         ("initial_cloud_label", 1, "true or false"),
     ],
 )
@@ -122,10 +135,10 @@ def test_values_at_the_edges_of_the_declarations_build_envs(tmp_path):
         "reward": "paper-text", "loss": "cross-entropy", "alpha": 0, "beta": 0.0,
         "costs": [0, 0, 0, 0], "budget_fracs": [1.0], "num_traces": 1, "horizon": 1,
         "segment_mean": 0.0, "p_seen": 1.0, "refresh_every": 1, "cloud": "svm-all", "data_seed": 0,
-        "privileged": True, "initial_cloud_label": True,
+        "initial_cloud_label": True,
     }
     options = validate_options(FACES_OPTIONS, edges, "Faces-Staged-v0")
-    env = offbench.make_env("Faces-Staged-v0", num_envs=2, **options)
+    env = offbench.make_env("Faces-Staged-v0", num_envs=2, privileged=True, **options)
     assert env.bank.num_traces == 1 and env.bank.horizon == 1
     check_env_specs(env)
     p_seen_zero = validate_options(FACES_OPTIONS, {"p_seen": 0.0, "num_traces": 2}, "Faces-v0")

@@ -138,7 +138,10 @@ def test_calibration_of_the_wifi_link():
         ({"network": "wify"}, "network"),
         ({"network": {"name": "markov", "stay": 2.0}}, "stay"),
         ({"drives": {"holdout": 2}}, "unknown split"),
-        ({"horizon": 1}, "horizon"),
+        ({"horizon": 0}, "horizon"),
+        ({"budget_fracs": [0.5, 0.5]}, "twice"),
+        ({"traces": "lidar_{name}.parquet"}, "placeholder {name}"),
+        ({"num_traces": 4}, "num_traces=4 but the test split has 3 traces"),
         ({"reward": "paper"}, "reward"),
         ({"traces": "/nonexistent/traces.parquet"}, "not found"),
         ({"colour": "red"}, "colour"),
@@ -148,6 +151,13 @@ def test_bad_options_are_refused_in_one_line(options, message):
     with pytest.raises((OptionError, ValueError), match=message) as info:
         make(**options)
     assert "\n" not in str(info.value)
+
+
+def test_num_traces_keeps_the_first_traces_of_the_split():
+    full, first = make().bank, make(num_traces=2).bank
+    assert first.num_traces == 2
+    assert torch.equal(first.trace_ids, full.trace_ids[:2]) and torch.equal(first.label, full.label[:2])
+    assert torch.equal(first.payload_bytes, full.payload_bytes[:2])
 
 
 def test_declared_options_match_the_maker():

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from offbench.envs.links import make_link, mathis_throughput_mbps, stream_figures, stream_figures_from_plan, stream_sends
-from offbench.envs.network import LOST, InstantLink
+from offbench.envs.links.interface import LOST, InstantLink
 
 
 def test_stream_over_a_constant_link_by_hand():

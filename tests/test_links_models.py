@@ -16,7 +16,7 @@ from offbench.envs.links import (
     max_min_level,
     max_min_shares,
 )
-from offbench.envs.network import LOST
+from offbench.envs.links.interface import LOST
 
 KEYS = torch.arange(2000, dtype=torch.int64) * 3 + 11
 

@@ -14,7 +14,7 @@ import torch
 from offbench.envs.links import MarkovCapacity, make_link
 from offbench.envs.links.keyed import keyed_uniform, stream_id
 from offbench.envs.links.mahimahi import capacity_trace, write_mahimahi
-from offbench.envs.network import LOST, InstantLink
+from offbench.envs.links.interface import LOST, InstantLink
 
 E, T = 48, 40
 

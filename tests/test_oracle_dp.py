@@ -16,7 +16,7 @@ import torch
 
 import offbench.baselines.oracle_dp as oracle_dp
 from offbench.baselines.oracle_dp import solve_oracle
-from offbench.envs.network import LOST, LinkPlan
+from offbench.envs.links.interface import LOST, LinkPlan
 from offbench.envs.rewards import LOSSES, NO_PREDICTION, REWARD_PRESETS, RewardModel
 
 CUSTOM = RewardModel(alpha=3.0, beta=0.5, costs=(0.3, 0.7, 1.1, 2.9))

@@ -1,6 +1,6 @@
 """Small links for tests and benchmarks: a constant delay, losses at chosen steps, a random plan.
 
-They implement :class:`offbench.envs.network.Link` exactly as a real link model does (batched, pure
+They implement :class:`offbench.envs.links.interface.Link` exactly as a real link model does (batched, pure
 torch, a pure function of the keys), but with behaviour simple enough to check by hand.
 """
 
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from offbench.envs.network import LOST, Link, LinkPlan
+from offbench.envs.links.interface import LOST, Link, LinkPlan
 
 __all__ = ["ConstantDelayLink", "ScriptedLink", "RandomLink", "uniform_from_key"]
 

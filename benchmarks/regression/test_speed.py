@@ -31,7 +31,7 @@ import torch
 import offbench
 from offbench.baselines.heuristics import RandomPolicy
 from offbench.baselines.oracle_dp import solve_oracle
-from offbench.envs.network import FixedBudget
+from offbench.envs.budget import FixedBudget
 from offbench.evaluation import EvalProtocol, link_keys
 from offbench.registry import algo_registry, env_registry
 from offbench.results import load_episodes

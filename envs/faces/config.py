@@ -1,11 +1,17 @@
-"""Parameters of the Faces data: :class:`FaceDataConfig`, its validation and the split sizes.
+"""Parameters of the Faces scenario: its options (:class:`FacesConfig`) and its data (:class:`FaceDataConfig`).
 
-The defaults are the calibrated ones (see :mod:`offbench.envs.faces.embeddings` for what they
-reproduce); every field is checked on construction, so a bad value fails before any data is made.
+:class:`FacesConfig` is the scenario's config, the single source of the defaults of its options
+(the stream's horizon 80, segment mean 7, p_seen 0.6 and refresh every 3 steps among them): the
+option table of ``Faces-v0`` and ``Faces-Staged-v0`` is derived from its fields, and the stream and
+bank functions take their defaults from it. :class:`FaceDataConfig` holds the calibrated data and
+robot parameters (see :mod:`offbench.envs.faces.embeddings` for what they reproduce); every field
+is checked on construction, so a bad value fails before any data is made.
 """
 
 from __future__ import annotations
 
+import re
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -13,12 +19,105 @@ from typing import Any
 
 import numpy as np
 
+from offbench.options import DeprecatedSpellingWarning
+from offbench.envs.scenario import ScenarioConfig, option, shared
+from offbench.envs.traces import SPLIT_PLACEHOLDER
 from offbench.envs.faces.seeding import check_seed
 
-__all__ = ["FaceDataConfig", "DEFAULT_SPLIT_SIZES", "jsonable"]
+__all__ = [
+    "FacesConfig",
+    "FaceDataConfig",
+    "DEFAULT_SPLIT_SIZES",
+    "CLOUD_MODELS",
+    "CLOUD_ALIASES",
+    "FACE_PAYLOAD_BYTES",
+    "cloud_model_name",
+    "jsonable",
+]
 
 #: Traces per split: the paper's 100 test traces, as many validation traces, a training bank.
 DEFAULT_SPLIT_SIZES: Mapping[str, int] = MappingProxyType({"train": 2000, "val": 100, "test": 100})
+
+#: Cloud models: ground truth (the published code's human labeller) or an SVM on all identities'
+#: train images.
+CLOUD_MODELS = ("ground-truth", "svm-all")
+#: Old spellings of :data:`CLOUD_MODELS` that still work: ``"oracle"`` meant ground truth (not the
+#: hindsight oracle policy).
+CLOUD_ALIASES: Mapping[str, str] = MappingProxyType({"oracle": "ground-truth"})
+
+#: Bytes a Faces cloud query uploads: one 640x480 camera frame as a quality-75 JPEG is about
+#: 40 KB (an assumption of offbench's; the paper gives no figure). Only a congested link
+#: (``network=...``) turns it into delay; with the paper's instant link it is accounting only.
+FACE_PAYLOAD_BYTES = 40_000.0
+
+_PLACEHOLDER = re.compile(r"\{[^{}]*\}")
+
+
+def cloud_model_name(cloud: str) -> str:
+    """The cloud model's name in today's spelling (``"oracle"`` gives ``"ground-truth"``, with a warning).
+
+    Raises:
+        ValueError: for a name that is not a cloud model.
+    """
+    renamed = CLOUD_ALIASES.get(cloud)
+    if renamed is not None:
+        warnings.warn(
+            f"cloud={cloud!r} is the old spelling of cloud={renamed!r} (same traces); write cloud={renamed!r}",
+            DeprecatedSpellingWarning,
+            stacklevel=3,
+        )
+        return renamed
+    if cloud not in CLOUD_MODELS:
+        raise ValueError(f"cloud must be one of {CLOUD_MODELS}, got {cloud!r}")
+    return cloud
+
+
+def _embeddings_path(value: str) -> str:
+    """Option validator of ``embeddings``: one file holds every split, so it takes no placeholder."""
+    placeholder = _PLACEHOLDER.search(value)
+    if placeholder:
+        raise ValueError(
+            f"{value!r} has the placeholder {placeholder.group()}, but one embeddings file holds "
+            f"every split (its 'split' column); {SPLIT_PLACEHOLDER} is for traces=..."
+        )
+    return value
+
+
+@dataclass(frozen=True)
+class FacesConfig(ScenarioConfig):
+    """The options of ``Faces-v0`` and ``Faces-Staged-v0`` (``--env-opt KEY=VALUE``), with their defaults.
+
+    Besides the options every scenario shares (:class:`~offbench.envs.scenario.ScenarioConfig`):
+    the stream (horizon, segments, seen share, image refresh), the cloud model, the data seed, a
+    user's embeddings file, the staged protocol's quirk and the link's payload and clock.
+    """
+
+    num_traces: int | None = shared("num_traces", doc="traces in the split's bank (default: 2000 train, 100 val, 100 test)")
+    horizon: int = shared("horizon", 80)
+    segment_mean: float = option(
+        "float", 7.0, low=0.0, doc="mean of the Poisson segment length (a segment lasts Poisson + 1 steps)"
+    )
+    p_seen: float = option("float", 0.6, low=0.0, high=1.0, doc="probability that a segment shows an identity the robot knows")
+    refresh_every: int = option("int", 3, low=1, doc="a new image of the same identity every this many steps")
+    cloud: str = option(
+        "str", "ground-truth", choices=CLOUD_MODELS, aliases=CLOUD_ALIASES,
+        doc="cloud model: ground truth (ground-truth; oracle is its old spelling) or an SVM trained on every identity (svm-all)",
+    )
+    data_seed: int = option("int", 0, low=0, doc="seed of the identities, images, robot model and traces")
+    embeddings: str | None = option(
+        "path", None, nullable=True, validator=_embeddings_path,
+        doc="a face embeddings file (Parquet or CSV, one row per image) instead of generated faces",
+    )
+    initial_cloud_label: bool = option(
+        "bool", False, doc="staged quirk of the published code: the cloud cache starts with y_0 for free"
+    )
+    payload_bytes: float = option(
+        "float", FACE_PAYLOAD_BYTES, low=0.0,
+        doc="bytes one cloud query uploads (default: one 640x480 JPEG camera frame, about 40 KB)",
+    )
+    step_seconds: float = option(
+        "float", 0.1, low=0.0, low_open=True, doc="seconds per time step (10 Hz video by default): the link's clock"
+    )
 
 
 @dataclass(frozen=True)

@@ -3,8 +3,8 @@
 Both are linear SVCs with libsvm's probability estimates (Platt scaling fitted by an internal
 5-fold cross-validation, then pairwise coupling), trained the way the published code trained its
 robot model. The robot knows only the seen identities, so it is always wrong on an unseen face; the
-"svm-all" cloud knows every identity. The default cloud is ground truth instead (the published
-code's human oracle), which needs no model (:data:`CLOUD_MODELS`).
+"svm-all" cloud knows every identity. The default cloud is ground truth instead (``"ground-truth"``:
+the published code's human labeller), which needs no model (:data:`CLOUD_MODELS`).
 
 scikit-learn 1.9 deprecates ``SVC(probability=True)`` (removal planned for 1.11). Its recommended
 replacement, ``CalibratedClassifierCV``, calibrates one-vs-rest and gives unseen faces a confidence
@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from sklearn.svm import SVC
 
-from offbench.envs.faces.config import FaceDataConfig
+from offbench.envs.faces.config import CLOUD_MODELS, FaceDataConfig
 from offbench.envs.faces.embeddings import FaceEmbeddings
 from offbench.envs.faces.seeding import (
     STREAM_CLOUD_SVC,
@@ -35,10 +35,6 @@ from offbench.envs.faces.seeding import (
 )
 
 __all__ = ["FaceModel", "RobotModel", "CloudSVM", "CLOUD_MODELS"]
-
-#: Cloud model options: ground truth (the published code's human oracle) or an SVM on all
-#: identities' train images.
-CLOUD_MODELS = ("oracle", "svm-all")
 
 
 class FaceModel(Protocol):

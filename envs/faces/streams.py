@@ -18,9 +18,9 @@ import numpy as np
 import torch
 
 from offbench.envs.traces import SPLITS, TraceBank
-from offbench.envs.faces.config import jsonable
+from offbench.envs.faces.config import FacesConfig, cloud_model_name, jsonable
 from offbench.envs.faces.embeddings import FaceEmbeddings
-from offbench.envs.faces.models import CLOUD_MODELS, CloudSVM, FaceModel
+from offbench.envs.faces.models import CloudSVM, FaceModel
 from offbench.envs.faces.seeding import SPLIT_STREAM_KEYS, STREAM_TRACES, check_seed, random_stream
 
 __all__ = [
@@ -89,11 +89,11 @@ def sample_face_streams(
     *,
     split: str,
     num_traces: int,
-    horizon: int = 80,
+    horizon: int = FacesConfig.horizon,
     seed: int = 0,
-    segment_mean: float = 7.0,
-    p_seen: float = 0.6,
-    refresh_every: int = 3,
+    segment_mean: float = FacesConfig.segment_mean,
+    p_seen: float = FacesConfig.p_seen,
+    refresh_every: int = FacesConfig.refresh_every,
 ) -> FaceStreams:
     """Draw which identity and image every step of every trace shows.
 
@@ -178,12 +178,12 @@ def generate_face_traces(
     *,
     split: str,
     num_traces: int,
-    horizon: int = 80,
+    horizon: int = FacesConfig.horizon,
     seed: int = 0,
-    segment_mean: float = 7.0,
-    p_seen: float = 0.6,
-    refresh_every: int = 3,
-    cloud: str = "oracle",
+    segment_mean: float = FacesConfig.segment_mean,
+    p_seen: float = FacesConfig.p_seen,
+    refresh_every: int = FacesConfig.refresh_every,
+    cloud: str = FacesConfig.cloud,
     cloud_model: FaceModel | None = None,
 ) -> TraceBank:
     """Build a bank of face traces (streams from :func:`sample_face_streams`).
@@ -196,8 +196,9 @@ def generate_face_traces(
         robot: the robot's model (usually a :class:`RobotModel`).
         split, num_traces, horizon, seed, segment_mean, p_seen, refresh_every: see
             :func:`sample_face_streams`.
-        cloud: ``"oracle"`` (prediction = label, confidence 1, as in the published code) or
-            ``"svm-all"`` (an SVM fitted on every train-split image of every identity).
+        cloud: ``"ground-truth"`` (prediction = label, confidence 1, as in the published code;
+            ``"oracle"`` is its old spelling) or ``"svm-all"`` (an SVM fitted on every
+            train-split image of every identity).
         cloud_model: a fitted cloud model for ``"svm-all"`` (when omitted, one is fitted here
             with the robot's ``C`` and seed).
 
@@ -205,9 +206,8 @@ def generate_face_traces(
         The bank, with feature ``frame_diff`` (squared distance between the current and previous
         embedding over 4, 0 at ``t = 0``), the embeddings and ``num_classes = K``.
     """
-    if cloud not in CLOUD_MODELS:
-        raise ValueError(f"cloud must be one of {CLOUD_MODELS}, got {cloud!r}")
-    if cloud == "oracle" and cloud_model is not None:
+    cloud = cloud_model_name(cloud)
+    if cloud == "ground-truth" and cloud_model is not None:
         raise ValueError("cloud_model is only used with cloud='svm-all'")
     streams = sample_face_streams(
         data, split=split, num_traces=num_traces, horizon=horizon, seed=seed,
@@ -219,7 +219,7 @@ def generate_face_traces(
     step_index = step_index.reshape(streams.image.shape)
     used_emb = data.embedding[used]
     robot_pred, robot_conf = robot.predict(used_emb)
-    if cloud == "oracle":
+    if cloud == "ground-truth":
         cloud_pred = data.identity[used]
         cloud_conf = np.ones(len(used), dtype=np.float32)
     else:

@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 import torch
 
-from offbench.envs.network import LOST, Link, LinkPlan
+from offbench.envs.links.interface import LOST, Link, LinkPlan
 
 __all__ = ["StreamFigures", "stream_sends", "stream_figures", "stream_figures_from_plan", "mathis_throughput_mbps"]
 
@@ -107,7 +107,7 @@ def stream_figures(link: Link, keys: torch.Tensor, payload_bytes: torch.Tensor) 
     """What the ``stream`` policy receives over ``link`` in the episodes ``keys``.
 
     Args:
-        link: any :class:`~offbench.envs.network.Link` (its ``overhead``, if it has one, converts
+        link: any :class:`~offbench.envs.links.interface.Link` (its ``overhead``, if it has one, converts
             payload to wire bytes; otherwise 1).
         keys: ``[E]`` int64 episode keys.
         payload_bytes: ``[E, T]`` payload per step, or ``[T]`` for the same in every episode.

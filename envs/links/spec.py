@@ -12,7 +12,7 @@ command line or in a grid file::
 
 :func:`normalise_link_spec` checks a spec (every parameter against its
 :class:`~offbench.options.Option`, unknown names refused with the close matches) and returns it
-with every default filled in; :func:`make_link` builds the :class:`~offbench.envs.network.Link`.
+with every default filled in; :func:`make_link` builds the :class:`~offbench.envs.links.interface.Link`.
 Errors are :class:`LinkSpecError`, one line naming the parameter and the problem.
 """
 
@@ -25,7 +25,7 @@ from typing import Any
 
 from offbench.options import Option, OptionError, validate_options
 
-from offbench.envs.network import InstantLink, Link
+from offbench.envs.links.interface import InstantLink, Link
 from offbench.envs.links.capacity import JUMPS, CapacityModel, ConstantCapacity, MarkovCapacity, TraceCapacity
 from offbench.envs.links.link import CongestedLink
 from offbench.envs.links.loss import GilbertElliott
@@ -227,11 +227,11 @@ def make_link(spec: Any = "instant", step_seconds: float = 0.1) -> Link:
 
     Args:
         spec: a name or a table (see the module docstring and :func:`normalise_link_spec`), or a
-            :class:`~offbench.envs.network.Link`, returned as it is.
+            :class:`~offbench.envs.links.interface.Link`, returned as it is.
         step_seconds: seconds per time step of the scenario.
 
     Returns:
-        :class:`~offbench.envs.network.InstantLink` for ``"instant"``, else a
+        :class:`~offbench.envs.links.interface.InstantLink` for ``"instant"``, else a
         :class:`~offbench.envs.links.link.CongestedLink`.
 
     Raises:

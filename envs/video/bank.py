@@ -21,14 +21,14 @@ This is the cheap, pure half of a build (numpy and pandas only): it takes the fr
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import pandas as pd
 import torch
 
-from offbench.envs.traces import TraceBank
+from offbench.envs.traces import TraceBank, recorded_split_rows
 from offbench.envs.video.calibration import ScoreCalibration
 from offbench.envs.video.frames import THUMBNAIL_SHAPE, frame_difference
 from offbench.envs.video.labels import CLASS_NAMES, NUM_CLASSES, count_class
@@ -324,36 +324,18 @@ def assemble_bank(
 
 
 def split_rows(bank: TraceBank, split: str) -> torch.Tensor:
-    """Rows of ``bank`` that belong to ``split`` according to its provenance.
+    """Rows of ``bank`` that belong to ``split`` according to its provenance
+    (:func:`offbench.envs.traces.recorded_split_rows`).
 
     Raises:
         ValueError: if the bank records no split assignment or ``split`` has no traces.
     """
-    assignment = bank.provenance.get("splits")
-    if not isinstance(assignment, Mapping):
-        raise ValueError("this trace bank records no split assignment (provenance 'splits')")
-    ids = assignment.get(split)
-    if not ids:
-        raise ValueError(f"this trace bank has no {split!r} traces")
-    position = {int(t): i for i, t in enumerate(bank.trace_ids.tolist())}
-    missing = [t for t in ids if int(t) not in position]
-    if missing:
-        raise ValueError(f"the {split!r} split names trace ids the bank lacks, e.g. {missing[0]}")
-    return torch.tensor([position[int(t)] for t in ids], dtype=torch.int64)
+    return recorded_split_rows(bank, split)
 
 
 def select_traces(bank: TraceBank, rows: torch.Tensor) -> TraceBank:
-    """The bank restricted to ``rows`` (trace ids and provenance are kept)."""
-    rows = torch.as_tensor(rows, dtype=torch.int64)
-    tensors = {
-        name: getattr(bank, name)[rows]
-        for name in ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features", "trace_ids")
-    }
-    optional = {
-        name: None if getattr(bank, name) is None else getattr(bank, name)[rows]
-        for name in ("embedding", "payload_bytes")
-    }
-    return replace(bank, provenance=dict(bank.provenance), **tensors, **optional)
+    """The bank restricted to ``rows`` (trace ids and provenance are kept): :meth:`TraceBank.select`."""
+    return bank.select(rows)
 
 
 def step_payload_bytes(bank: TraceBank) -> torch.Tensor:

@@ -1,4 +1,7 @@
-"""The Faces data and banks, built once per process: :func:`build_face_data`, :func:`build_face_banks`.
+"""The Faces trace banks and the data they are made of, built once per process.
+
+:func:`build_face_data` gives the embeddings and the robot's model, :func:`build_face_banks` the
+trace bank of each split (the scenario's data source, :func:`faces_bank`, calls it).
 
 Building the banks and fitting the SVMs are most of the cost of making a Faces env, and every env
 of a run (test, validation and training envs of every cell in the same process) asks for the same
@@ -14,12 +17,12 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from offbench.envs.traces import SPLITS, TraceBank
-from offbench.envs.faces.config import DEFAULT_SPLIT_SIZES, FaceDataConfig
+from offbench.envs.faces.config import DEFAULT_SPLIT_SIZES, FaceDataConfig, FacesConfig, cloud_model_name
 from offbench.envs.faces.embeddings import FaceEmbeddings, generate_face_embeddings, load_face_embeddings
-from offbench.envs.faces.models import CLOUD_MODELS, CloudSVM, RobotModel
+from offbench.envs.faces.models import CloudSVM, RobotModel
 from offbench.envs.faces.streams import check_trace_args, generate_face_traces
 
-__all__ = ["build_face_data", "build_face_banks"]
+__all__ = ["build_face_data", "build_face_banks", "faces_bank"]
 
 
 def _file_key(path: str | Path | None) -> tuple[str, int, int] | None:
@@ -92,13 +95,13 @@ def build_face_banks(
     cfg: FaceDataConfig | None = None,
     *,
     splits: Mapping[str, int] | None = None,
-    horizon: int = 80,
+    horizon: int = FacesConfig.horizon,
     seed: int = 0,
     embeddings_path: str | Path | None = None,
-    cloud: str = "oracle",
-    segment_mean: float = 7.0,
-    p_seen: float = 0.6,
-    refresh_every: int = 3,
+    cloud: str = FacesConfig.cloud,
+    segment_mean: float = FacesConfig.segment_mean,
+    p_seen: float = FacesConfig.p_seen,
+    refresh_every: int = FacesConfig.refresh_every,
 ) -> dict[str, TraceBank]:
     """Generate (or load) the embeddings, fit the robot and build one trace bank per split.
 
@@ -112,7 +115,8 @@ def build_face_banks(
         horizon: steps per trace.
         seed: seeds the traces (``cfg.seed`` seeds the data and the robot).
         embeddings_path: a user's embeddings file instead of the synthetic data.
-        cloud: ``"oracle"`` or ``"svm-all"`` (see :func:`generate_face_traces`).
+        cloud: ``"ground-truth"`` (``"oracle"`` is its old spelling) or ``"svm-all"`` (see
+            :func:`generate_face_traces`).
         segment_mean, p_seen, refresh_every: see :func:`sample_face_streams`.
 
     Returns:
@@ -128,10 +132,36 @@ def build_face_banks(
             raise ValueError(f"splits keys must be among {SPLITS}, got {name!r}")
         items.append((name, count))
         check_trace_args(name, count, horizon, seed, segment_mean, p_seen, refresh_every)
-    if cloud not in CLOUD_MODELS:
-        raise ValueError(f"cloud must be one of {CLOUD_MODELS}, got {cloud!r}")
+    # One spelling, so that an old one shares the cached banks of the new.
+    cloud = cloud_model_name(cloud)
     banks = _cached_banks(
         cfg, tuple(items), int(horizon), int(seed), _file_key(embeddings_path), cloud,
         float(segment_mean), float(p_seen), int(refresh_every),
     )
     return dict(banks)
+
+
+def faces_bank(config: FacesConfig, split: str) -> TraceBank:
+    """The Faces scenario's data source: the bank of ``split`` that ``config`` describes.
+
+    Args:
+        config: the scenario's options (stream, cloud, data seed, embeddings file, bank size).
+        split: ``"train"``, ``"val"`` or ``"test"``.
+
+    Returns:
+        The (cached, shared) bank of ``config.num_traces`` traces, by default
+        :data:`~offbench.envs.faces.config.DEFAULT_SPLIT_SIZES` of ``split``.
+    """
+    size = config.num_traces if config.num_traces is not None else DEFAULT_SPLIT_SIZES[split]
+    banks = build_face_banks(
+        FaceDataConfig(seed=config.data_seed),
+        splits={split: int(size)},
+        horizon=config.horizon,
+        seed=config.data_seed,
+        segment_mean=config.segment_mean,
+        p_seen=config.p_seen,
+        refresh_every=config.refresh_every,
+        cloud=config.cloud,
+        embeddings_path=config.embeddings,
+    )
+    return banks[split]
