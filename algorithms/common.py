@@ -1,7 +1,8 @@
-"""What every learning algorithm shares besides its networks: configs, envs, collector, log, weights.
+"""What every learning algorithm shares besides its networks and its loop: envs, collector, log, weights.
 
 Each algorithm file (``a2c_lstm.py``, ``ppo.py``, ``dqn.py``) reads top to bottom like TorchRL's
-sota-implementations and uses these helpers for the parts that are not the algorithm itself.
+sota-implementations; its config class builds on :mod:`offbench.algorithms.config`, its training
+runs in a loop of :mod:`offbench.algorithms.loop`, and both use these helpers.
 """
 
 from __future__ import annotations
@@ -10,10 +11,8 @@ import csv
 import hashlib
 import io
 import time
-import tomllib
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field, replace
-from importlib import resources
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -26,17 +25,12 @@ from torchrl.modules.utils import get_primers_from_module
 
 from offbench.atomic import atomic_write
 from offbench.errors import one_line
-from offbench.options import Option
 from offbench.schema import TRAIN_FILE, WEIGHTS_FILE
 
 __all__ = [
     "WEIGHTS_FILE",
     "TRAIN_FILE",
     "WeightsFileError",
-    "load_algo_config",
-    "load_quick_frames",
-    "learner_options",
-    "frames_budget",
     "train_env",
     "train_collector",
     "recurrent_env",
@@ -55,90 +49,12 @@ class WeightsFileError(ValueError):
     """A ``policy.pt`` that cannot be loaded into a policy (the message names the file and why)."""
 
 
-def load_algo_config(name: str) -> tuple[dict[str, Any], dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
-    """The ``(defaults, per-env defaults, presets)`` of ``algorithms/configs/<name>.toml``.
-
-    A config file has a ``[defaults]`` table, optional ``[env."<env id>"]`` tables that override
-    the defaults for one env, and optional ``[preset.<name>]`` tables (e.g. ``paper``).
-    """
-    text = resources.files("offbench.algorithms").joinpath("configs", f"{name}.toml").read_text()
-    data = tomllib.loads(text)
-    return dict(data.get("defaults", {})), dict(data.get("env", {})), dict(data.get("preset", {}))
-
-
-def load_quick_frames(name: str) -> int | None:
-    """The ``[quick] frames`` of ``algorithms/configs/<name>.toml``: the learner's quick budget
-    (``AlgoEntry.quick_frames``), or None when the file has no ``[quick]`` table."""
-    text = resources.files("offbench.algorithms").joinpath("configs", f"{name}.toml").read_text()
-    quick = tomllib.loads(text).get("quick", {})
-    unknown = sorted(set(quick) - {"frames"})
-    if unknown:
-        raise ValueError(f"configs/{name}.toml: [quick] takes frames only, got {', '.join(unknown)}")
-    return quick.get("frames")
-
-
-def _positive(kind: str, doc: str) -> Option:
-    return Option(kind, low=1 if kind == "int" else 0.0, low_open=kind == "float", doc=doc)
-
-
-def _unit(doc: str, *, low_open: bool = False) -> Option:
-    return Option("float", low=0.0, high=1.0, low_open=low_open, doc=doc)
-
-
-# Keys whose range the inferred one (any number >= 0) does not capture.
-_DECLARED: dict[str, Option] = {
-    "num_envs": _positive("int", "parallel episodes per batch"),
-    "rollout": _positive("int", "steps per env per batch"),
-    "gamma": _unit("discount"),
-    "lmbda": _unit("GAE lambda (1: n-step returns)"),
-    "lr": _positive("float", "learning rate"),
-    "actor_lr": _positive("float", "actor learning rate"),
-    "critic_lr": _positive("float", "critic learning rate"),
-    "reward_scale": _positive("float", "factor on rewards while learning"),
-    "max_grad_norm": _positive("float", "gradient-norm clip"),
-    "lstm_hidden": _positive("int", "LSTM width"),
-    "fc_hidden": _positive("int", "width of the layer after the LSTM"),
-    "hidden": Option("list[int]", low=1, doc="hidden layer widths"),
-    "epochs": _positive("int", "passes over each batch"),
-    "minibatches": _positive("int", "minibatches per pass, split along the env dimension"),
-    "clip_epsilon": Option("float", low=0.0, high=1.0, low_open=True, high_open=True, doc="PPO clip range"),
-    "batch_size": _positive("int", "transitions per gradient step"),
-    "buffer_size": _positive("int", "replay buffer capacity"),
-    "updates_per_frame": _positive("float", "gradient steps per collected frame"),
-    "target_tau": _unit("soft target-network update rate", low_open=True),
-    "eps_init": _unit("initial exploration rate"),
-    "eps_end": _unit("final exploration rate"),
-    "eps_frames": _positive("int", "frames over which exploration anneals"),
-    "optimizer": Option("str", choices=("adam", "rmsprop"), doc="the optimiser"),
-}
-
-
-def learner_options(defaults: dict[str, Any]) -> dict[str, Option]:
-    """Declarations of the keys of ``defaults`` whose range is narrower than "a number >= 0".
-
-    Each declaration carries the key's default; keys not declared here are inferred by the
-    registry (:func:`offbench.options.infer_options`).
-    """
-    out: dict[str, Option] = {}
-    for name, option in _DECLARED.items():
-        if name in defaults:
-            value = defaults[name]
-            out[name] = replace(option, default=tuple(value) if isinstance(value, list) else value)
-    return out
-
-
-def frames_budget(config: dict[str, Any]) -> int:
-    """Training frames the config asks for (``frames``), rounded down to whole collector batches
-    (at least one)."""
-    batch = int(config["num_envs"]) * int(config["rollout"])
-    return max(batch, int(config["frames"]) // batch * batch)
-
-
-def train_env(ctx: Any, config: dict[str, Any]):
-    """The training env: the cell's scenario on the train split, seeded from the cell's seed."""
+def train_env(ctx: Any, num_envs: int):
+    """The training env: the cell's scenario on the train split with ``num_envs`` episodes per
+    batch, seeded from the cell's seed."""
     from offbench.evaluation import derive_seed
 
-    return ctx.make_env(split="train", num_envs=int(config["num_envs"]), seed=derive_seed(ctx.seed, "train"))
+    return ctx.make_env(split="train", num_envs=num_envs, seed=derive_seed(ctx.seed, "train"))
 
 
 def train_collector(env: Any, policy: nn.Module, frames_per_batch: int, total_frames: int, **kwargs: Any) -> Collector:
@@ -239,15 +155,16 @@ class TrainLog:
             self._recent = torch.cat([self._recent, finished.to(torch.float32)])[-self.return_window :]
         return self._frames
 
-    def log(self, **values: float) -> None:
-        """Record one batch's losses (or other figures) beside frames, wall time and mean return."""
+    def log(self, **values: float | torch.Tensor) -> None:
+        """Record one batch's losses (or other figures: numbers or one-element tensors) beside
+        frames, wall time and mean return."""
         if self._bar is not None:
             self._bar.update(self._frames - self._bar.n)
         if not self._recent.numel():
             return
         mean_return = float(self._recent.mean())
         row = {"frames": self._frames, "wall_time": round(self.elapsed, 3), "mean_return": mean_return}
-        row.update({k: float(v) for k, v in values.items()})
+        row.update({k: float(v.item() if isinstance(v, torch.Tensor) else v) for k, v in values.items()})
         self.rows.append(row)
         if self._bar is not None:
             self._bar.set_postfix_str(f"return {mean_return:.1f}")

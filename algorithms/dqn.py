@@ -1,41 +1,53 @@
 """Double DQN on TorchRL's DQNLoss, with a target network, a replay buffer and masked epsilon-greedy.
 
-Reads top to bottom: make the Q-network from the env's specs, the exploration module (epsilon
-greedy that only ever picks valid actions), the collector, the replay buffer, the loss and its
-target-network updater, then one loop of collect -> extend the buffer -> gradient steps ->
-target update -> ``collector.update_policy_weights_()`` -> log. Masked actions get the lowest
+Reads top to bottom: the settings (:class:`DQNConfig`), the Q-network from the env's specs, the
+exploration module (epsilon greedy that only ever picks valid actions), the training loop
+(:class:`~offbench.algorithms.loop.OffPolicyLoop`: collect, scale rewards, extend the replay
+buffer, sync weights, log, save), the loss and its target-network updater, then the update after
+each batch: anneal epsilon -> gradient steps -> target update. Masked actions get the lowest
 Q-value, so neither acting nor the double-DQN target ever chooses one.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.data.replay_buffers.samplers import RandomSampler
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import RewardSum, TransformedEnv
 from torchrl.modules import EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, SoftUpdate
 
-from offbench.contract import AlgoEntry, BuildContext
-from offbench.algorithms.common import (
-    TrainLog,
-    frames_budget,
-    learner_options,
-    load_algo_config,
-    load_quick_frames,
-    save_weights,
-    train_collector,
-    train_env,
-    weights_loader,
-)
+from offbench.algorithms.common import train_env, weights_loader
+from offbench.algorithms.config import LearnerConfig, setting
+from offbench.algorithms.loop import Figures, OffPolicyLoop
 from offbench.algorithms.models import N_ACTIONS, mlp, observation_size
+from offbench.contract import AlgoEntry, BuildContext
 
-__all__ = ["QPolicy", "DQN", "train_dqn"]
+__all__ = ["DQNConfig", "QPolicy", "DQN", "train_dqn"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class DQNConfig(LearnerConfig):
+    """The settings of dqn; their values are in ``configs/dqn.toml``."""
+
+    learner: ClassVar[str] = "dqn"
+
+    lr: float = setting("learning rate", low=0.0, low_open=True)
+    hidden: tuple[int, ...] = setting("hidden layer widths", low=1)
+    init_random_frames: int = setting("frames of random actions before learning starts", low=0)
+    buffer_size: int = setting("replay buffer capacity", low=1)
+    batch_size: int = setting("transitions per gradient step", low=1)
+    updates_per_frame: float = setting("gradient steps per collected frame", low=0.0, low_open=True)
+    target_tau: float = setting("soft target-network update rate", low=0.0, high=1.0, low_open=True)
+    eps_init: float = setting("initial exploration rate", low=0.0, high=1.0)
+    eps_end: float = setting("final exploration rate", low=0.0, high=1.0)
+    eps_frames: int = setting("frames over which exploration anneals", low=1)
+
 
 #: What a transition needs for the double-DQN target; the rest of a batch stays out of the buffer.
 TRANSITION_KEYS = (
@@ -77,73 +89,61 @@ class QPolicy(TensorDictModuleBase):
 
 def build(ctx: BuildContext) -> QPolicy:
     """The untrained Q-policy for a cell."""
-    return QPolicy(ctx.env, tuple(int(h) for h in ctx.config["hidden"]))
+    return QPolicy(ctx.env, DQNConfig.of(ctx.config).hidden)
 
 
 def train_dqn(ctx: BuildContext, policy: QPolicy, run_dir: Path) -> dict[str, Any]:
     """Train ``policy`` in place on the train split; writes train.csv and policy.pt."""
-    cfg = ctx.config
-    env = TransformedEnv(train_env(ctx, cfg), RewardSum())
-    total_frames = frames_budget(cfg)
-    frames_per_batch = int(cfg["num_envs"]) * int(cfg["rollout"])
+    cfg = DQNConfig.of(ctx.config)
+    env = TransformedEnv(train_env(ctx, cfg.num_envs), RewardSum())
     # Epsilon anneals once per batch (EGreedyModule.step costs a loop iteration per frame).
     explore = EGreedyModule(
         env.action_spec_unbatched,
-        eps_init=cfg["eps_init"],
-        eps_end=cfg["eps_end"],
-        annealing_num_steps=max(1, int(cfg["eps_frames"]) // frames_per_batch),
+        eps_init=cfg.eps_init,
+        eps_end=cfg.eps_end,
+        annealing_num_steps=max(1, cfg.eps_frames // cfg.batch_frames),
         action_mask_key="action_mask",
     )
     # Random frames come in whole batches (the collector would round them up anyway).
-    init_random_frames = -(-int(cfg["init_random_frames"]) // frames_per_batch) * frames_per_batch
-    collector = train_collector(
+    init_random_frames = -(-cfg.init_random_frames // cfg.batch_frames) * cfg.batch_frames
+    loop = OffPolicyLoop(
+        ctx,
+        policy,
+        run_dir,
+        cfg,
         env,
         TensorDictSequential(policy.qnet, explore),
-        frames_per_batch,
-        total_frames,
+        buffer_size=cfg.buffer_size,
+        keys=TRANSITION_KEYS,
         init_random_frames=init_random_frames,
     )
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(int(cfg["buffer_size"])), sampler=RandomSampler())
-    batch_size = int(cfg["batch_size"])
     loss = DQNLoss(policy.qnet, delay_value=True, double_dqn=True, loss_function="smooth_l1",
                    action_space=env.action_spec_unbatched)
-    loss.make_value_estimator(gamma=cfg["gamma"])
-    target = SoftUpdate(loss, tau=cfg["target_tau"])
-    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg["lr"])
-    log = TrainLog(run_dir, total_frames, time_limit=cfg.get("time_limit"), return_window=int(cfg["num_envs"]),
-                   progress=ctx.progress)
-    updates_per_batch = max(1, round(frames_per_batch * cfg["updates_per_frame"]))
+    loss.make_value_estimator(gamma=cfg.gamma)
+    target = SoftUpdate(loss, tau=cfg.target_tau)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
+    updates_per_batch = max(1, round(cfg.batch_frames * cfg.updates_per_frame))
     value = torch.tensor(0.0)
-    try:
-        for batch in collector:
-            frames = log.episodes(batch)
-            batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg["reward_scale"])
-            buffer.extend(batch.select(*TRANSITION_KEYS).reshape(-1))
-            explore.step()
-            if frames >= init_random_frames:
-                # The buffer does not change during a batch's updates, so their minibatches are drawn
-                # in one call: the same indices as one draw per update, without the per-call cost.
-                for minibatch in buffer.sample(batch_size * updates_per_batch).split(batch_size):
-                    terms = loss(minibatch)
-                    value = terms["loss"]
-                    optimizer.zero_grad()
-                    value.backward()
-                    nn.utils.clip_grad_norm_(loss.parameters(), cfg["max_grad_norm"])
-                    optimizer.step()
-                # One soft update per batch: target_tau is the rate per batch of updates.
-                target.step()
-            collector.update_policy_weights_()
-            log.log(loss=value.item(), epsilon=float(explore.eps))
-            if log.out_of_time():
-                break
-    finally:
-        collector.shutdown()
-        summary = log.close()
-    save_weights(policy, run_dir, "dqn", cfg)
-    return summary
 
+    def update(buffer: TensorDictReplayBuffer, frames: int) -> Figures:
+        nonlocal value
+        explore.step()
+        if frames >= init_random_frames:
+            # The buffer does not change during a batch's updates, so their minibatches are drawn
+            # in one call: the same indices as one draw per update, without the per-call cost.
+            for minibatch in buffer.sample(cfg.batch_size * updates_per_batch).split(cfg.batch_size):
+                terms = loss(minibatch)
+                value = terms["loss"]
+                optimizer.zero_grad()
+                value.backward()
+                nn.utils.clip_grad_norm_(loss.parameters(), cfg.max_grad_norm)
+                optimizer.step()
+            # One soft update per batch: target_tau is the rate per batch of updates.
+            target.step()
+        return {"loss": value, "epsilon": explore.eps}
 
-_DEFAULTS, _ENV_DEFAULTS, _PRESETS = load_algo_config("dqn")
+    return loop.run(update)
+
 
 DQN = AlgoEntry(
     id="dqn",
@@ -152,9 +152,5 @@ DQN = AlgoEntry(
     train=train_dqn,
     load=weights_loader("dqn"),
     splits=("train",),
-    defaults=_DEFAULTS,
-    env_defaults=_ENV_DEFAULTS,
-    presets=_PRESETS,
-    options=learner_options(_DEFAULTS),
-    quick_frames=load_quick_frames("dqn"),
+    **DQNConfig.entry_fields(),
 )

@@ -265,7 +265,7 @@ class RecurrentActorCritic(TensorDictModuleBase):
         """
         return TensorDictSequential(self.actor, self.critic_trunk)
 
-    def training_policy(self) -> "RecurrentCollectorPolicy":
+    def training_policy(self) -> RecurrentCollectorPolicy:
         """What the training collector runs: :meth:`collector_policy` in one forward (same weights,
         same keys, same random draws)."""
         return RecurrentCollectorPolicy(self)

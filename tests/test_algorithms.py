@@ -1,12 +1,17 @@
 """Learning algorithms: tiny real training runs on every registered env, determinism, weights files,
-option declarations, masks and recurrent state. Every test iterates over the registry's learners."""
+typed configs and their option tables, the shared training loop, masks and recurrent state. Every
+test iterates over the registry's learners."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
 import sys
+import tomllib
+import typing
+from importlib import resources
 
 import numpy as np
 import pandas as pd
@@ -15,7 +20,8 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import offbench
-from offbench.algorithms.common import WEIGHTS_FILE, env_minibatches, frames_budget
+from offbench.algorithms.common import WEIGHTS_FILE, env_minibatches
+from offbench.algorithms.config import LearnerConfig, config_class
 from offbench.evaluation import EvalProtocol
 from offbench.options import OptionError, validate_options
 from offbench.pipeline import Cell, reevaluate, resolve_algo_config, run_cell
@@ -62,7 +68,8 @@ def test_learner_entries_declare_splits_load_and_valid_configs(algo):
         validate_options(schema, values, f"{algo} preset {name}")
     config = resolve_algo_config(entry, {}, "Faces-v0")
     assert config["frames"] > 0 and config["time_limit"] > 0
-    assert frames_budget(config) % (config["num_envs"] * config["rollout"]) == 0
+    typed = config_class(algo).of(config)
+    assert typed.total_frames % typed.batch_frames == 0 and typed.batch_frames == config["num_envs"] * config["rollout"]
 
 
 @pytest.mark.parametrize(
@@ -87,6 +94,171 @@ def test_learning_rates_must_be_positive(algo):
         if key in schema:
             with pytest.raises(OptionError, match=f"'{key}'.*> 0"):
                 validate_options(schema, {key: 0.0}, algo)
+
+
+def _config_file(algo: str) -> tuple[str, dict]:
+    text = resources.files("offbench.algorithms").joinpath("configs", f"{algo}.toml").read_text()
+    return text, tomllib.loads(text)
+
+
+def _fits(value, hint) -> bool:
+    """Whether a value is of a config field's type (an int is a float, as in Python's typing)."""
+    if hint == float | None:
+        return value is None or _fits(value, float)
+    if hint == tuple[int, ...]:
+        return isinstance(value, tuple) and all(_fits(v, int) for v in value)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+@pytest.mark.parametrize("algo", LEARNERS)
+def test_the_option_table_is_the_config_class(algo):
+    """AlgoEntry.options is derived from the learner's config class: one option per field, of the
+    field's type, with a doc and the config file's default; the typed view of a resolved config
+    holds the same values as the dict, of the declared types."""
+    entry, cls = algo_registry.get(algo), config_class(algo)
+    assert issubclass(cls, LearnerConfig) and cls.learner == algo
+    names = [f.name for f in dataclasses.fields(cls)]
+    assert entry.options == cls.options() and set(entry.option_schema()) == set(names)
+    assert entry.defaults == cls.values().defaults and entry.quick_frames == cls.values().quick_frames
+    hints = typing.get_type_hints(cls)
+    for name, option in entry.option_schema().items():
+        assert option.doc, f"{algo}.{name} has no doc"
+        default = entry.defaults[name]
+        assert option.default == (tuple(default) if isinstance(default, list) else default)
+        expected = {int: "int", float: "float", bool: "bool", str: "str", tuple[int, ...]: "list[int]",
+                    float | None: "float"}[hints[name]]
+        assert option.kind == expected and option.nullable == (hints[name] == float | None), name
+    for env_id in ENVS:
+        config = resolve_algo_config(entry, {}, env_id)
+        typed = cls.of(config)
+        for name in names:
+            value = getattr(typed, name)
+            assert value == (tuple(config[name]) if isinstance(config[name], list) else config[name]), name
+            assert _fits(value, hints[name]), (name, value)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            typed.gamma = 0.5
+
+
+@pytest.mark.parametrize("algo", LEARNERS)
+def test_the_config_files_hold_the_classes_fields_and_values_only(algo):
+    """Every table of configs/<algo>.toml names fields of the class, [defaults] gives every field
+    a value, and the file has no comments but its one-line header (the reasons are in docs)."""
+    text, data = _config_file(algo)
+    fields = {f.name for f in dataclasses.fields(config_class(algo))}
+    assert set(data) <= {"defaults", "env", "preset", "quick"}
+    assert set(data["defaults"]) == fields
+    for table in [*data.get("env", {}).values(), *data.get("preset", {}).values()]:
+        assert set(table) <= fields
+    assert set(data.get("quick", {})) <= {"frames"}
+    comments = [line for line in text.splitlines() if "#" in line]
+    assert comments == text.splitlines()[:1], comments
+    assert "docs/algorithms.md" in comments[0]
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [("num_envs", 2.5, "must be an integer"), ("gamma", "high", "must be a finite number in \\[0, 1\\]"),
+     ("frames", True, "must be an integer >= 1"), ("rollout", -3, "must be an integer >= 1"),
+     ("time_limit", float("inf"), "must be a finite number > 0"), ("reward_scale", [0.1], "must be a finite number")],
+)
+@pytest.mark.parametrize("algo", LEARNERS)
+def test_a_value_of_the_wrong_kind_or_range_is_refused_in_one_line_naming_learner_and_key(algo, key, value, message):
+    entry, cls = algo_registry.get(algo), config_class(algo)
+    with pytest.raises(OptionError, match=f"^{algo}: option '{key}' {message}") as excinfo:
+        resolve_algo_config(entry, {key: value}, "Faces-v0")
+    assert "\n" not in str(excinfo.value)
+    # The typed view refuses the same value in a resolved config (a plugin's or a hand-made one).
+    config = {**resolve_algo_config(entry, {}, "Faces-v0"), key: value}
+    with pytest.raises(OptionError, match=f"^{algo}: option '{key}' {message}"):
+        cls.of(config)
+
+
+@pytest.mark.parametrize("algo", LEARNERS)
+def test_the_typed_view_refuses_unknown_and_missing_keys_and_too_many_minibatches(algo):
+    cls = config_class(algo)
+    config = resolve_algo_config(algo_registry.get(algo), {}, "Faces-v0")
+    with pytest.raises(OptionError, match=f"^{algo} has no option 'gama'; did you mean gamma"):
+        cls.of({**config, "gama": 0.9})
+    with pytest.raises(OptionError, match=f"^{algo}: the config lacks 'rollout'"):
+        cls.of({k: v for k, v in config.items() if k != "rollout"})
+    if "minibatches" in config:
+        with pytest.raises(OptionError, match=f"^{algo}: option 'minibatches' \\(9\\) cannot exceed num_envs \\(8\\)"):
+            cls.of({**config, "num_envs": 8, "minibatches": 9})
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda t: t.replace("[defaults]", "[defaults]\nlearning_rate = 0.1"),
+         "^{algo} \\(configs/{algo}.toml \\[defaults\\]\\) has no option 'learning_rate'"),
+        (lambda t: t.replace("gamma = 0.99", "gamma = 1.5"),
+         "^{algo} \\(configs/{algo}.toml \\[defaults\\]\\): option 'gamma' must be a finite number in \\[0, 1\\]"),
+        (lambda t: t.replace("gamma = 0.99", 'gamma = "0.99"'),
+         "^{algo} \\(configs/{algo}.toml \\[defaults\\]\\): option 'gamma' must be"),
+        (lambda t: t.replace("gamma = 0.99\n", ""), "^{algo}: configs/{algo}.toml \\[defaults\\] lacks 'gamma'"),
+        (lambda t: t + '\n[env."Faces-v0"]\nnum_envs = 0\n',
+         "^{algo} \\(configs/{algo}.toml \\[env.\"Faces-v0\"\\]\\): option 'num_envs' must be an integer >= 1"),
+        (lambda t: t + "\n[preset.fast]\nrollout = 1.5\n",
+         "^{algo} \\(configs/{algo}.toml \\[preset.fast\\]\\): option 'rollout' must be an integer"),
+        (lambda t: t.replace("[quick]", "[quick]\nseconds = 60"), "^{algo}: configs/{algo}.toml \\[quick\\] takes frames only"),
+        (lambda t: t + "\n[sweeps]\nlr = [1e-3]\n", "^{algo}: configs/{algo}.toml has a table \\[sweeps\\]"),
+    ],
+)
+@pytest.mark.parametrize("algo", LEARNERS)
+def test_a_config_file_that_does_not_fit_its_class_is_refused_in_one_line(algo, edit, message):
+    cls = config_class(algo)
+    text, _ = _config_file(algo)
+    assert cls.parse_values(text) == cls.values()
+    with pytest.raises(OptionError, match=message.format(algo=algo)) as excinfo:
+        cls.parse_values(edit(text))
+    assert "\n" not in str(excinfo.value)
+
+
+def test_the_on_policy_loop_scales_rewards_drops_collection_keys_and_shuts_down_on_error(tmp_path):
+    """The loop hands the update a batch without the dropped keys and with rewards times
+    reward_scale; an update that raises still leaves train.csv written and no weights file."""
+    from torchrl.envs import RewardSum
+
+    from offbench.algorithms.common import recurrent_env, train_env
+    from offbench.algorithms.loop import OnPolicyLoop
+    from offbench.algorithms.ppo import PPOLSTMConfig
+
+    entry = algo_registry.get("ppo-lstm")
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    for scale in (1.0, 0.25):
+        torch.manual_seed(0)
+        config = resolve_algo_config(entry, {**tiny("ppo-lstm"), "reward_scale": scale}, "Faces-v0")
+        env = offbench.make_env("Faces-v0", num_envs=2, seed=0, split="test")
+        ctx = offbench.BuildContext(
+            env_id="Faces-v0", env=env, seed=0, config=config,
+            make_env=lambda **kw: offbench.make_env("Faces-v0", **kw),
+        )
+        policy = entry.build(ctx)
+        cfg = PPOLSTMConfig.of(config)
+        played = recurrent_env(train_env(ctx, cfg.num_envs), policy.collector_policy()).append_transform(RewardSum())
+        run_dir = tmp_path / str(scale)
+        run_dir.mkdir()
+        loop = OnPolicyLoop(ctx, policy, run_dir, cfg, played, policy.training_policy(), drop_keys=("critic_embed",))
+
+        def update(batch, scale=scale):
+            seen[scale] = batch
+            raise Stop
+
+        with pytest.raises(Stop):
+            loop.run(update)
+        assert (run_dir / "train.csv").is_file() and not (run_dir / WEIGHTS_FILE).exists()
+    assert "critic_embed" not in seen[1.0].keys() and ("next", "reward") in seen[1.0].keys(True)
+    assert seen[1.0].batch_size == torch.Size([8, 40])
+    assert torch.equal(seen[1.0]["next", "reward"] * 0.25, seen[0.25]["next", "reward"])
+    assert seen[1.0]["next", "reward"].abs().sum() > 0
 
 
 def test_the_paper_preset_is_the_papers_architecture_and_settings():
@@ -320,8 +492,8 @@ def test_the_training_collector_policy_collects_what_the_reference_modules_colle
 
 
 def test_the_training_collector_policy_defers_to_the_reference_outside_sampling():
-    from offbench.algorithms.models import RecurrentActorCritic
     from offbench.algorithms.common import recurrent_env
+    from offbench.algorithms.models import RecurrentActorCritic
 
     env = offbench.make_env("Faces-v0", num_envs=4, seed=0, split="train")
     model = RecurrentActorCritic(env, 8, 8)
@@ -336,8 +508,8 @@ def test_the_training_collector_policy_defers_to_the_reference_outside_sampling(
 
 def test_the_training_collector_policy_zeroes_the_state_of_fresh_episodes():
     """Given stale hidden states, envs flagged is_init start from zeros, as with LSTMModule."""
-    from offbench.algorithms.models import RecurrentActorCritic
     from offbench.algorithms.common import recurrent_env
+    from offbench.algorithms.models import RecurrentActorCritic
 
     env = offbench.make_env("Faces-v0", num_envs=6, seed=0, split="train")
     model = RecurrentActorCritic(env, 8, 8)
