@@ -49,6 +49,10 @@ KINDS = (
 )
 
 
+#: Which old-spelling notes this process has shown (the ``registry`` of ``warnings.warn_explicit``).
+_SPELLING_NOTES: dict[Any, Any] = {}
+
+
 class OptionError(ValueError):
     """An option value that does not fit its declaration (the message names both)."""
 
@@ -211,11 +215,16 @@ class Option:
                 raise OptionError(f"option {name!r} must not be empty")
             renamed = dict(self.aliases).get(value)
             if renamed is not None:
-                warnings.warn(
+                # Attributed to no source line, so that the note prints as one line; shown once
+                # per process and spelling, however often the options are checked.
+                warnings.warn_explicit(
                     f"option {name!r}: {value!r} is the old spelling of {renamed!r} (same behaviour); "
                     f"write {name}={renamed}",
                     DeprecatedSpellingWarning,
-                    stacklevel=2,
+                    filename="offbench",
+                    lineno=0,
+                    module="offbench.options",
+                    registry=_SPELLING_NOTES,
                 )
                 value = renamed
             if self.choices is not None and value not in self.choices:

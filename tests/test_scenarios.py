@@ -198,6 +198,20 @@ def test_cloud_oracle_is_the_old_spelling_of_ground_truth():
         check_env_options("Faces-v0", {"cloud": "human"})
 
 
+def test_an_option_alias_is_replaced_with_a_one_line_note():
+    declared = Option("str", default="new", choices=("new", "other"), aliases={"old": "new"})
+    assert declared.aliases == (("old", "new"),) and hash(declared)
+    with pytest.warns(DeprecatedSpellingWarning, match="option 'x': 'old' is the old spelling of 'new'") as caught:
+        assert declared.check("x", "old") == "new"
+    assert len(caught) == 1 and "\n" not in str(caught[0].message)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert declared.check("x", "other") == "other"
+    for bad in ({"old": "missing"}, {"other": "new"}):
+        with pytest.raises(ValueError, match="alias"):
+            Option("str", choices=("new", "other"), aliases=bad)
+
+
 # -------------------------------------------------------------- a scenario written from scratch
 @dataclasses.dataclass(frozen=True)
 class BlinkConfig(ScenarioConfig):
