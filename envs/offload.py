@@ -15,7 +15,8 @@ answer enters at once and the env runs exactly the paper's dynamics, with no pen
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase

@@ -41,13 +41,13 @@ from typing import Any, ClassVar, TypeVar
 
 import torch
 
-from offbench.options import Option, validate_options
 from offbench.contract import RESERVED_ENV_OPTIONS, SPLITS, EnvEntry
 from offbench.envs.links import make_link, network_option
 from offbench.envs.links.interface import Link
 from offbench.envs.offload import DEFAULT_BUDGET_FRACS, OffloadEnv
 from offbench.envs.rewards import LOSSES, REWARD_PRESETS, RewardModel, reward_preset
 from offbench.envs.traces import TraceBank, check_trace_file, load_split_traces
+from offbench.options import Option, validate_options
 
 __all__ = [
     "SHARED_OPTIONS",
@@ -326,7 +326,7 @@ def scenario_entry(
         protocol: ``"paper"`` or ``"staged"``.
 
     Returns:
-        An :class:`~offbench.registry.EnvEntry` whose ``make(*, num_envs, seed, split,
+        An :class:`~offbench.contract.EnvEntry` whose ``make(*, num_envs, seed, split,
         privileged=False, **options)`` validates the options and builds the env; the maker keeps
         what it was made of as ``make.config``, ``make.source`` and ``make.protocol``.
     """

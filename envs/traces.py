@@ -32,9 +32,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from offbench.contract import SPLITS
-
 from offbench.atomic import atomic_write
+from offbench.contract import SPLITS
 
 __all__ = [
     "TraceBank",

@@ -8,6 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from test_algorithms import tiny as tiny_learner
 from torchrl.envs.utils import check_env_specs
 
 import offbench
@@ -19,7 +20,6 @@ from offbench.evaluation import EvalProtocol, evaluate_policy
 from offbench.options import OptionError
 from offbench.pipeline import Cell, run_cell
 from offbench.registry import algo_registry
-from test_algorithms import tiny as tiny_learner
 
 #: A tiny scenario: six drives of 60 scans, traces of 20 steps (three test traces).
 TINY = {"drives": {"fit": 3, "train": 1, "val": 1, "test": 1}, "drive_steps": 60, "horizon": 20, "eval_stride": 20}

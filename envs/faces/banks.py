@@ -16,11 +16,11 @@ import functools
 from collections.abc import Mapping
 from pathlib import Path
 
-from offbench.envs.traces import SPLITS, TraceBank
 from offbench.envs.faces.config import DEFAULT_SPLIT_SIZES, FaceDataConfig, FacesConfig, cloud_model_name
 from offbench.envs.faces.embeddings import FaceEmbeddings, generate_face_embeddings, load_face_embeddings
 from offbench.envs.faces.models import CloudSVM, RobotModel
 from offbench.envs.faces.streams import check_trace_args, generate_face_traces
+from offbench.envs.traces import SPLITS, TraceBank
 
 __all__ = ["build_face_data", "build_face_banks", "faces_bank"]
 

@@ -19,10 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from offbench.options import DeprecatedSpellingWarning
+from offbench.envs.faces.seeding import check_seed
 from offbench.envs.scenario import ScenarioConfig, option, shared
 from offbench.envs.traces import SPLIT_PLACEHOLDER
-from offbench.envs.faces.seeding import check_seed
+from offbench.options import DeprecatedSpellingWarning
 
 __all__ = [
     "FacesConfig",

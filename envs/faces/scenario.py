@@ -14,11 +14,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from offbench.options import Option
-from offbench.envs.offload import OffloadEnv
-from offbench.envs.scenario import make_scenario_env, scenario_entry
 from offbench.envs.faces.banks import faces_bank
 from offbench.envs.faces.config import FACE_PAYLOAD_BYTES, FacesConfig
+from offbench.envs.offload import OffloadEnv
+from offbench.envs.scenario import make_scenario_env, scenario_entry
+from offbench.options import Option
 
 __all__ = ["make_faces", "FACES_V0", "FACES_STAGED_V0", "FACES_OPTIONS", "FACE_PAYLOAD_BYTES", "FacesConfig"]
 

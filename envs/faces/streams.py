@@ -17,11 +17,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from offbench.envs.traces import SPLITS, TraceBank
 from offbench.envs.faces.config import FacesConfig, cloud_model_name, jsonable
 from offbench.envs.faces.embeddings import FaceEmbeddings
 from offbench.envs.faces.models import CloudSVM, FaceModel
 from offbench.envs.faces.seeding import SPLIT_STREAM_KEYS, STREAM_TRACES, check_seed, random_stream
+from offbench.envs.traces import SPLITS, TraceBank
 
 __all__ = [
     "FaceStreams",

@@ -15,11 +15,24 @@ banks, cached by :mod:`.cache`), :mod:`.scenario` (the registered envs).
 
 from __future__ import annotations
 
-from offbench.envs.lidar.banks import GENERATOR, GENERATOR_VERSION, LidarBanks, LidarDataConfig, build_lidar_banks, build_scan_table
+from offbench.envs.lidar.banks import (
+    GENERATOR,
+    GENERATOR_VERSION,
+    LidarBanks,
+    LidarDataConfig,
+    build_lidar_banks,
+    build_scan_table,
+)
 from offbench.envs.lidar.features import FeatureSpec
 from offbench.envs.lidar.models import ModelConfig
 from offbench.envs.lidar.scanner import ScannerSpec, cast_scans
-from offbench.envs.lidar.scans import DriveSet, ScanTableError, read_scan_table, scan_table_from_point_clouds, simulate_scan_table
+from offbench.envs.lidar.scans import (
+    DriveSet,
+    ScanTableError,
+    read_scan_table,
+    scan_table_from_point_clouds,
+    simulate_scan_table,
+)
 from offbench.envs.lidar.world import CLASS_NAMES, WorldConfig, simulate_drive
 
 __all__ = [

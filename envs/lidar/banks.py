@@ -30,14 +30,13 @@ import pandas as pd
 import torch
 
 from offbench.atomic import atomic_write
-from offbench.envs.traces import TraceBank
 from offbench.envs.lidar.cache import cache_dir, cache_key
 from offbench.envs.lidar.features import FeatureSpec
 from offbench.envs.lidar.models import ModelConfig, fit_cloud_model, fit_robot_model
 from offbench.envs.lidar.scanner import ScannerSpec
 from offbench.envs.lidar.scans import (
-    DATA_SPLITS,
     BYTES_PER_POINT,
+    DATA_SPLITS,
     DriveSet,
     class_shares,
     feature_columns,
@@ -46,6 +45,7 @@ from offbench.envs.lidar.scans import (
     simulate_scan_table,
 )
 from offbench.envs.lidar.world import CLASS_NAMES, WorldConfig
+from offbench.envs.traces import TraceBank
 
 __all__ = [
     "GENERATOR",

@@ -33,12 +33,11 @@ import numpy as np
 import pandas as pd
 import torch
 
-from offbench.threads import torch_threads
 from offbench.envs.lidar.features import (
     ROBOT_FEATURE_NAMES,
     FeatureSpec,
-    cloud_features,
     cloud_feature_names,
+    cloud_features,
     path_descriptor,
     points_to_range_image,
     robot_features,
@@ -47,6 +46,7 @@ from offbench.envs.lidar.features import (
 from offbench.envs.lidar.render import scan_drive
 from offbench.envs.lidar.scanner import ScannerSpec
 from offbench.envs.lidar.world import CLASS_NAMES, WorldConfig, simulate_drive
+from offbench.threads import torch_threads
 
 __all__ = [
     "DATA_SPLITS",

@@ -27,12 +27,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from offbench.options import Option
+from offbench.envs.lidar.banks import LidarDataConfig, build_lidar_banks
+from offbench.envs.lidar.scans import DATA_SPLITS
 from offbench.envs.offload import OffloadEnv
 from offbench.envs.scenario import ScenarioConfig, make_scenario_env, option, scenario_entry, shared
 from offbench.envs.traces import TraceBank
-from offbench.envs.lidar.banks import LidarDataConfig, build_lidar_banks
-from offbench.envs.lidar.scans import DATA_SPLITS
+from offbench.options import Option
 
 __all__ = [
     "LidarConfig",

@@ -15,6 +15,7 @@ paper's "16.4 Mbps received" is a wire rate (16.4 Mbit/s / 3.92 Hz = 523 KB per 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 import torch
 
 from offbench.envs.links.interface import LOST, Link, LinkPlan

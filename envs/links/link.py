@@ -27,8 +27,8 @@ from typing import Any
 
 import torch
 
-from offbench.envs.links.interface import LOST, Link, LinkPlan
 from offbench.envs.links.capacity import CapacityModel
+from offbench.envs.links.interface import LOST, Link, LinkPlan
 from offbench.envs.links.loss import GilbertElliott
 from offbench.envs.links.sharing import CrossTraffic
 

@@ -23,15 +23,14 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from offbench.options import Option, OptionError, validate_options
-
-from offbench.envs.links.interface import InstantLink, Link
 from offbench.envs.links.capacity import JUMPS, CapacityModel, ConstantCapacity, MarkovCapacity, TraceCapacity
+from offbench.envs.links.interface import InstantLink, Link
 from offbench.envs.links.link import CongestedLink
 from offbench.envs.links.loss import GilbertElliott
 from offbench.envs.links.mahimahi import TraceFormatError, read_mahimahi
 from offbench.envs.links.presets import PRESETS
 from offbench.envs.links.sharing import CrossTraffic
+from offbench.options import Option, OptionError, validate_options
 
 __all__ = [
     "LinkSpecError",

@@ -19,10 +19,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from offbench.options import Option
 from offbench.envs.offload import OffloadEnv
 from offbench.envs.scenario import ScenarioConfig, make_scenario_env, option, scenario_entry, shared
 from offbench.envs.traces import TraceBank, load_split_traces, read_traces
+from offbench.options import Option
 
 __all__ = [
     "VideoConfig",
