@@ -1,8 +1,16 @@
 """offbench's version, in a module of its own so that anything may read it without importing the
-package's entry points (provenance records it in every run.json)."""
+package's entry points (provenance records it in every run.json).
+
+It is written once, in pyproject.toml; this reads it from the installed distribution's metadata.
+"""
 
 from __future__ import annotations
 
+from importlib.metadata import PackageNotFoundError, version
+
 __all__ = ["__version__"]
 
-__version__ = "0.1.0"
+try:
+    __version__ = version("offbench")
+except PackageNotFoundError:  # the source tree on sys.path without an install
+    __version__ = "0+unknown"

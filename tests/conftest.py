@@ -1,15 +1,42 @@
-"""Test settings: one torch thread, as offbench runs every cell (see offbench.threads)."""
+"""Test settings: one torch thread, as offbench runs every cell (see offbench.threads), and caches
+that live in a temporary directory of the test session, never in the user's.
 
+Tiers (markers registered in pyproject.toml): ``python -m pytest`` runs everything;
+``python -m pytest -m "not slow"`` is the fast tier; ``-m subprocess`` selects the tests that start
+offbench in new processes. docs/ci.md gives their times.
+"""
+
+from __future__ import annotations
+
+import sys
+import textwrap
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
 import torch
 
 torch.set_num_threads(1)
 
+#: offbench's cache (the LIDAR scan tables and banks; ``offbench.envs.lidar.cache.CACHE_VARIABLE``).
+#: It falls back on ``XDG_CACHE_HOME``, the cache root of matplotlib, torch and most other
+#: libraries, which the session moves too.
+CACHE_VARIABLE = "OFFBENCH_CACHE_DIR"
 
-import sys
-import textwrap
-from pathlib import Path
 
-import pytest
+@pytest.fixture(scope="session", autouse=True)
+def hermetic_caches(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """Point every cache at one temporary directory of this session, for subprocesses too.
+
+    Set in ``os.environ``, so that every ``offbench`` command a test starts inherits it. What the
+    session builds (for example the default LIDAR banks, about 85 s cold) is built once and shared
+    by every test that needs it; tests of the cache itself set a directory of their own.
+    """
+    root = tmp_path_factory.mktemp("caches")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv(CACHE_VARIABLE, str(root / "offbench"))
+        patch.setenv("XDG_CACHE_HOME", str(root / "xdg"))
+        yield root
 
 
 def write_plugin(root: Path, dist: str, version: str, modules: dict[str, str], entry_points: dict[str, dict[str, str]]) -> Path:

@@ -43,21 +43,29 @@ def _complete_and_valid(out):
 def test_a_killed_run_resumes_where_it_stopped(tmp_path):
     reference = _start(tmp_path / "reference")
     assert reference.wait(timeout=900) == 0, reference.stderr.read()
+    cells = {p.parent.name for p in _finished(tmp_path / "reference")}
+    assert len(cells) >= 4  # the grid's six cells and the two reference policies
 
     out = tmp_path / "killed"
     proc = _start(out)
     deadline = time.time() + 600
     while not _finished(out) and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be killed"
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
-    done_before = len(_finished(out))
-    assert done_before >= 1
+    # The kill landed mid-run: some cells had finished, and others had not.
+    finished = {p.parent.name for p in _finished(out)}
+    assert finished, "no cell had finished when the run was killed"
+    assert finished < cells, f"every cell had finished before the kill ({len(finished)} of {len(cells)})"
+    left = len(cells) - len(finished)
 
     again = _start(out)
     stdout, stderr = again.communicate(timeout=900)
     assert again.returncode == 0, stderr
-    assert stdout.count("skipped (finished before)") == done_before
+    assert stdout.count("skipped (finished before)") == len(finished)
+    assert stdout.count(": done in ") == left, stdout
+    assert {p.parent.name for p in _finished(out)} == cells
     pd.testing.assert_frame_equal(_complete_and_valid(out), _complete_and_valid(tmp_path / "reference"))
 
 

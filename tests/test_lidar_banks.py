@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
+import re
 import subprocess
 import sys
 
@@ -20,8 +22,9 @@ from offbench.envs.lidar.scans import ScanTableError, class_shares, read_scan_ta
 from offbench.envs.lidar.world import CLASS_NAMES, WorldConfig, simulate_drive
 
 #: A few short drives: enough for every split, built in seconds.
-TINY = LidarDataConfig(drive_steps=60, drives={"fit": 3, "train": 1, "val": 1, "test": 1}, horizon=20,
-                       train_stride=10, eval_stride=20)
+_TINY_ARGS = {"drive_steps": 60, "drives": {"fit": 3, "train": 1, "val": 1, "test": 1}, "horizon": 20,
+              "train_stride": 10, "eval_stride": 20}
+TINY = LidarDataConfig(**_TINY_ARGS)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -102,25 +105,38 @@ def _fields(cfg: LidarDataConfig) -> dict:
     return {f: getattr(cfg, f) for f in cfg.__dataclass_fields__} | {"drives": dict(cfg.drives)}
 
 
-_DIGEST = """
-import hashlib, sys
+#: The tensors whose bytes make a bank's digest below.
+_DIGESTED = ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features", "payload_bytes")
+
+_DIGEST = f"""
+import hashlib
 from offbench.envs.lidar.banks import LidarDataConfig, build_lidar_banks
-cfg = LidarDataConfig(drive_steps=60, drives={"fit": 3, "train": 1, "val": 1, "test": 1}, horizon=20, eval_stride=20)
-bank = build_lidar_banks(cfg, use_cache=False).banks["test"]
+bank = build_lidar_banks(LidarDataConfig(**{_TINY_ARGS!r}), use_cache=False).banks["test"]
 h = hashlib.sha256()
-for name in ("label", "robot_pred", "robot_conf", "cloud_pred", "cloud_conf", "features", "payload_bytes"):
+for name in {_DIGESTED!r}:
     h.update(getattr(bank, name).numpy().tobytes())
 print(h.hexdigest())
 """
 
 
+def _digest(bank) -> str:
+    h = hashlib.sha256()
+    for name in _DIGESTED:
+        h.update(getattr(bank, name).numpy().tobytes())
+    return h.hexdigest()
+
+
+@pytest.mark.subprocess
 def test_same_seed_same_banks_in_any_process():
-    digests = set()
+    # The same bank built here, in two other processes with other hash seeds: the same bytes.
+    bank = build_lidar_banks(TINY, use_cache=False).banks["test"]
+    assert all(getattr(bank, name).numel() for name in _DIGESTED)
+    here = _digest(bank)
+    assert re.fullmatch(r"[0-9a-f]{64}", here) and here != hashlib.sha256().hexdigest()  # not the empty digest
     for hash_seed in ("1", "2"):
         env = {**os.environ, "PYTHONHASHSEED": hash_seed}
         out = subprocess.run([sys.executable, "-c", _DIGEST], capture_output=True, text=True, env=env, check=True)
-        digests.add(out.stdout.strip())
-    assert len(digests) == 1
+        assert out.stdout.strip() == here, f"PYTHONHASHSEED={hash_seed}: {out.stdout.strip()!r} != {here!r}"
 
 
 def test_a_users_scan_table_goes_through_the_same_path(tiny_table, tmp_path):
