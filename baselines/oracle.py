@@ -15,7 +15,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from offbench.envs.network import FixedBudget
+from offbench.envs.budget import FixedBudget
 from offbench.contract import AlgoEntry
 from offbench.baselines.oracle_dp import solve_oracle
 

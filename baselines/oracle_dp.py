@@ -65,7 +65,7 @@ from dataclasses import dataclass
 
 import torch
 
-from offbench.envs.network import LinkPlan
+from offbench.envs.links.interface import LinkPlan
 from offbench.envs.rewards import LOSSES, NO_PREDICTION, RewardModel
 from offbench.threads import torch_threads
 
