@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import tomllib
 import types
 import typing
 from collections.abc import Mapping
@@ -33,11 +34,6 @@ from importlib import resources
 from typing import Any, ClassVar, TypeVar
 
 from offbench.options import Option, OptionError, validate_options
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
 
 __all__ = [
     "setting",
