@@ -7,6 +7,7 @@ and tells exactly which modules break a rule.
 from __future__ import annotations
 
 import ast
+import functools
 import importlib.util
 from pathlib import Path
 
@@ -104,6 +105,12 @@ def import_graph(modules: dict[str, Path]) -> dict[str, set[str]]:
     return graph
 
 
+@functools.cache
+def package_graph() -> dict[str, set[str]]:
+    """The import graph of the checked packages (parsed once per session)."""
+    return import_graph(MODULES)
+
+
 def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
     """One import cycle as a path ``[a, b, ..., a]``, or None."""
     state: dict[str, int] = {}  # 1: on the current path, 2: done
@@ -138,7 +145,7 @@ def test_every_package_is_found():
 
 
 def test_there_is_no_import_cycle():
-    cycle = find_cycle(import_graph(MODULES))
+    cycle = find_cycle(package_graph())
     assert cycle is None, "module-level import cycle: " + " -> ".join(cycle)
 
 
@@ -210,7 +217,7 @@ LEAVES = {
 
 @pytest.mark.parametrize("module", sorted(LEAVES))
 def test_bottom_modules_import_only_what_they_may(module):
-    graph = import_graph(MODULES)
+    graph = package_graph()
     assert graph[module] <= LEAVES[module], f"{module} imports {sorted(graph[module] - LEAVES[module])}"
     imported = {name.split(".")[0] for node in _module_level_imports(ast.parse(MODULES[module].read_text()).body)
                 for name in _imported_names(module, MODULES[module], node)}
