@@ -138,10 +138,10 @@ def _table_problem(table: pd.DataFrame, run_id: str, run: dict[str, Any]) -> str
     ids = sorted(set(table["run_id"].astype(str)))
     if ids != [run_id]:
         shown = ", ".join(ids[:3]) + (", ..." if len(ids) > 3 else "") if ids else "none"
-        return f"the episodes table's run_id ({shown}) is not its run.json's ({run_id})"
+        return f"the episodes table's run_id ({shown}) is not its {RUN_FILE}'s ({run_id})"
     expected = _expected_rows(run)
     if expected is not None and len(table) != expected:
-        return f"the episodes table has {len(table)} rows; its run.json's protocol makes {expected}"
+        return f"the episodes table has {len(table)} rows; its {RUN_FILE}'s protocol makes {expected}"
     return None
 
 
