@@ -9,7 +9,8 @@ threshold, a distance threshold) are chosen by a sweep on validation traces, nev
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase

@@ -28,9 +28,16 @@ from typing import Any
 
 import torch
 
+from offbench.baselines.heuristics import (
+    QUERY_CLOUD,
+    QUERY_ROBOT,
+    REUSE_CLOUD,
+    REUSE_ROBOT,
+    HeuristicPolicy,
+    sweep_on_validation,
+)
 from offbench.contract import AlgoEntry, BuildContext
 from offbench.options import Option
-from offbench.baselines.heuristics import QUERY_CLOUD, QUERY_ROBOT, REUSE_CLOUD, REUSE_ROBOT, HeuristicPolicy, sweep_on_validation
 
 __all__ = [
     "StreamPolicy",

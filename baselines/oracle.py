@@ -15,9 +15,9 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from offbench.envs.budget import FixedBudget
-from offbench.contract import AlgoEntry
 from offbench.baselines.oracle_dp import solve_oracle
+from offbench.contract import AlgoEntry
+from offbench.envs.budget import FixedBudget
 
 __all__ = ["OraclePolicy", "ORACLE"]
 

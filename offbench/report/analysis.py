@@ -19,6 +19,9 @@ import numpy as np
 import pandas as pd
 
 from offbench import stat_tables, stats
+from offbench.report.curves import learning_curves
+from offbench.report.links import LinkSummary, capacity_of, link_summary, link_varies
+from offbench.report.loading import ReportError
 from offbench.results import Results
 from offbench.scores import (
     BLOCK_KEYS,
@@ -30,9 +33,6 @@ from offbench.scores import (
     summary_table,
     with_block_columns,
 )
-from offbench.report.curves import learning_curves
-from offbench.report.links import LinkSummary, capacity_of, link_summary, link_varies
-from offbench.report.loading import ReportError
 
 __all__ = ["CONFIDENCE", "Figure", "BlockResult", "CapacitySweep", "Analysis", "analyse", "int_seed"]
 

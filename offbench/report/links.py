@@ -113,7 +113,7 @@ def link_summary(episodes: pd.DataFrame, runs: list[Mapping[str, Any]]) -> LinkS
     rows = []
     for algo, frame in episodes.groupby("algo", sort=True):
         def mean(column: str) -> float:
-            return float(frame[column].mean()) if column in frame else np.nan
+            return float(frame[column].mean()) if column in frame else np.nan  # noqa: B023 (called in this iteration)
 
         answered = frame[frame["cloud_answers"] > 0] if "cloud_answers" in frame else frame
         delay = float(answered["mean_cloud_delay"].mean()) if "mean_cloud_delay" in frame and len(answered) else np.nan
