@@ -24,12 +24,12 @@ from collections.abc import Callable
 import gymnasium
 import numpy as np
 import torch
-from timing import best_of, load_average
 
 import offbench
 import offbench.gym  # noqa: F401  (registers offbench/<id>)
 from offbench.baselines.heuristics import RandomPolicy
 from offbench.threads import torch_threads
+from timing import best_of, load_average
 
 
 def best_rate(run: Callable[[], int], steps: int, repeats: int) -> float:

@@ -24,9 +24,9 @@ import argparse
 from functools import partial
 
 import torch
-from timing import best_of, collect_once, load_average
 
 from offbench.threads import torch_threads
+from timing import best_of, collect_once, load_average
 
 
 def bench_speed(num_envs: int, steps: int, repeats: int) -> None:

@@ -16,13 +16,13 @@ import math
 
 import numpy as np
 import torch
-from timing import load_average, timed
 
 from offbench.envs.lidar.features import FeatureSpec, cloud_features, path_descriptor, robot_features, scan_change
 from offbench.envs.lidar.render import drive_obstacles, scan_seed
 from offbench.envs.lidar.scanner import ScannerSpec, cast_scans
 from offbench.envs.lidar.world import WorldConfig, simulate_drive
 from offbench.threads import torch_threads
+from timing import load_average, timed
 
 
 def numpy_reference_caster(spec: ScannerSpec, boxes: np.ndarray, cyls: np.ndarray) -> np.ndarray:

@@ -18,11 +18,11 @@ import argparse
 from functools import partial
 
 import torch
-from timing import best_of, load_average
 
 from offbench.envs.links import make_link, mathis_throughput_mbps, stream_figures
 from offbench.envs.links.interface import InstantLink
 from offbench.threads import torch_threads
+from timing import best_of, load_average
 
 SCAN_BYTES = 426_000.0
 MODELS = {

@@ -23,6 +23,7 @@ import time
 from functools import partial
 
 import torch
+
 from links import DelayedLink
 from timing import best_of, collect_once
 

@@ -31,12 +31,35 @@ def hermetic_caches(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     Set in ``os.environ``, so that every ``offbench`` command a test starts inherits it. What the
     session builds (for example the default LIDAR banks, about 85 s cold) is built once and shared
     by every test that needs it; tests of the cache itself set a directory of their own.
+
+    ``offbench run`` ends by writing a report (seconds of figures each time); the suite's runs
+    skip it (``OFFBENCH_NO_REPORT``) but those of tests/test_first_hour.py, which test it.
     """
     root = tmp_path_factory.mktemp("caches")
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv(CACHE_VARIABLE, str(root / "offbench"))
         patch.setenv("XDG_CACHE_HOME", str(root / "xdg"))
+        patch.setenv("OFFBENCH_NO_REPORT", "1")
         yield root
+
+
+#: Test modules whose LIDAR cases run on small banks of their own (a few short drives).
+SMALL_LIDAR_MODULES = {"test_lidar_env.py", "test_lidar_banks.py", "test_lidar_sim.py"}
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark slow every case that makes a LIDAR env at its default size outside the LIDAR modules.
+
+    Tests parametrised over the whole registry make each env with its default options; for the
+    LIDAR ids that is the full-size bank, which takes over a minute to build the first time in a
+    session. The LIDAR modules test the same code on small banks, so the fast tier leaves these out.
+    """
+    slow = pytest.mark.slow
+    for item in items:
+        params = getattr(getattr(item, "callspec", None), "params", {})
+        env_id = params.get("env_id")
+        if isinstance(env_id, str) and env_id.startswith("Lidar") and item.path.name not in SMALL_LIDAR_MODULES:
+            item.add_marker(slow)
 
 
 def write_plugin(root: Path, dist: str, version: str, modules: dict[str, str], entry_points: dict[str, dict[str, str]]) -> Path:

@@ -280,6 +280,7 @@ def test_the_paper_preset_is_the_papers_architecture_and_settings():
         resolve_algo_config(entry, {"preset": "fast"}, "Faces-v0")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", LEARNERS)
 @pytest.mark.parametrize("env_id", ENVS)
 def test_tiny_training_is_reproducible_and_its_weights_reevaluate_exactly(tmp_path, algo, env_id):
@@ -300,6 +301,8 @@ def test_tiny_training_is_reproducible_and_its_weights_reevaluate_exactly(tmp_pa
     pd.testing.assert_frame_equal(new.reset_index(drop=True), stored.reset_index(drop=True))
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_training_gives_the_same_numbers_in_another_process(tmp_path):
     """Same seed, another interpreter with another hash seed: the same curve and episodes."""
     cell = tiny_cell("a2c-lstm", "Faces-Staged-v0", seed=3)
@@ -599,6 +602,7 @@ def test_the_segment_lstm_computes_what_torchrls_lstm_module_computes(mode):
         assert torch.allclose(a, b, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_learning_moves_the_score_on_an_easy_variant(tmp_path):
     """Long segments (one face per episode) make "ask the cloud once, then reuse" easy to learn."""
     easy = {"segment_mean": 200.0, "horizon": 20}

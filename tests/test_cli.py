@@ -23,6 +23,8 @@ def _offbench(*args, cwd=None):
     )
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_run_small_grid_end_to_end(tmp_path):
     out = tmp_path / "results"
     done = _offbench("run", "--env", "Faces-v0", "--algo", "random,all-cloud", "--seeds", "0,1", "--out", str(out), *SMALL)
@@ -52,6 +54,8 @@ def test_run_grid_file(tmp_path):
     assert run["algo_config"]["step"] == 0.5
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 @pytest.mark.parametrize(
     "args,message",
     [
@@ -72,6 +76,8 @@ def test_bad_input_fails_early_with_one_line(tmp_path, args, message):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_bad_grid_files(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("envs = [\n")
@@ -81,6 +87,8 @@ def test_bad_grid_files(tmp_path):
     assert done.returncode == 2 and "unknown key(s) envz" in done.stderr
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_workers_auto_is_every_cpu_of_the_process_and_bad_counts_are_refused(tmp_path):
     from offbench import api
     from offbench.grid import GridError, available_cpus, load_grid
@@ -134,6 +142,8 @@ def test_workers_auto_leaves_each_cell_its_threads(monkeypatch, tmp_path):
         assert grid_module._cgroup_cpu_quota(str(quota)) == cpus
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_list_prints_registries():
     done = _offbench("list")
     assert done.returncode == 0

@@ -13,8 +13,11 @@ import pandas as pd
 import pytest
 
 from offbench.cells import cell_from_run
-from offbench.resume import verify_episodes
 from offbench.results import load_episodes, read_run
+from offbench.resume import verify_episodes
+
+#: Every test here starts offbench runs in new processes and waits for them.
+pytestmark = [pytest.mark.slow, pytest.mark.subprocess]
 
 GRID = ["--env", "Faces-v0", "--algo", "random,all-cloud", "--seeds", "0,1,2", "--num-traces", "3",
         "--trials", "2", "--budget-fracs", "0.2,1.0"]

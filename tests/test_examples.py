@@ -11,6 +11,9 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+#: The examples are pip-installed and run through the CLI in new processes.
+pytestmark = [pytest.mark.slow, pytest.mark.subprocess]
+
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = [ROOT / "examples" / "cloud-on-change", ROOT / "examples" / "faces-hard"]
 

@@ -258,6 +258,8 @@ print(h.hexdigest())
 """
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_traces_identical_across_processes_and_hash_seeds() -> None:
     # Two fresh interpreters with different hash seeds, run side by side (imports dominate).
     procs = [

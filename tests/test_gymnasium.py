@@ -60,6 +60,8 @@ def test_check_env_passes(env_id: str) -> None:
     assert not problems, problems
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_make_in_a_fresh_interpreter_without_importing_offbench() -> None:
     code = (
         "import sys, gymnasium\n"
@@ -261,7 +263,7 @@ def test_vector_env_plays_the_batched_torchrl_env() -> None:
     assert np.array_equal(obs, td["observation"].numpy())
     rng = np.random.default_rng(0)
     for _ in range(2):
-        for t in range(reference.horizon):  # paper protocol: every sub-env ends after T steps
+        for _step in range(reference.horizon):  # paper protocol: every sub-env ends after T steps
             actions = masked_random(rng, info["action_mask"])
             obs, rewards, terminated, truncated, info = envs.step(actions)
             td = reference.step(td.set("action", torch.as_tensor(actions)))["next"]

@@ -126,6 +126,7 @@ def _digest(bank) -> str:
     return h.hexdigest()
 
 
+@pytest.mark.slow
 @pytest.mark.subprocess
 def test_same_seed_same_banks_in_any_process():
     # The same bank built here, in two other processes with other hash seeds: the same bytes.

@@ -8,7 +8,6 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from test_algorithms import tiny as tiny_learner
 from torchrl.envs.utils import check_env_specs
 
 import offbench
@@ -20,6 +19,7 @@ from offbench.evaluation import EvalProtocol, evaluate_policy
 from offbench.options import OptionError
 from offbench.pipeline import Cell, run_cell
 from offbench.registry import algo_registry
+from test_algorithms import tiny as tiny_learner
 
 #: A tiny scenario: six drives of 60 scans, traces of 20 steps (three test traces).
 TINY = {"drives": {"fit": 3, "train": 1, "val": 1, "test": 1}, "drive_steps": 60, "horizon": 20, "eval_stride": 20}
@@ -84,6 +84,7 @@ def test_no_heuristic_beats_the_oracle_on_any_episode(env_id):
 VARIED = {"drives": {"fit": 3, "train": 1, "val": 1, "test": 3}, "drive_steps": 160, "horizon": 40, "eval_stride": 40}
 
 
+@pytest.mark.slow
 def test_the_link_binds_the_oracle():
     """With the default reward the hindsight optimum depends clearly on the link: an instant link
     beats WiFi, which beats the shared cellular uplink, on the same traces."""

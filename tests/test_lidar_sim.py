@@ -20,7 +20,15 @@ from offbench.envs.lidar.features import (
 )
 from offbench.envs.lidar.render import scan_drive
 from offbench.envs.lidar.scanner import NO_RETURN, Obstacles, ScannerSpec, cast_scans
-from offbench.envs.lidar.world import CLASS_NAMES, PEDESTRIAN, STATIC, VEHICLE, WorldConfig, path_distances, simulate_drive
+from offbench.envs.lidar.world import (
+    CLASS_NAMES,
+    PEDESTRIAN,
+    STATIC,
+    VEHICLE,
+    WorldConfig,
+    path_distances,
+    simulate_drive,
+)
 
 SPEC = ScannerSpec()
 

@@ -5,7 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from offbench.envs.links import make_link, mathis_throughput_mbps, stream_figures, stream_figures_from_plan, stream_sends
+from offbench.envs.links import (
+    make_link,
+    mathis_throughput_mbps,
+    stream_figures,
+    stream_figures_from_plan,
+    stream_sends,
+)
 from offbench.envs.links.interface import LOST, InstantLink
 
 

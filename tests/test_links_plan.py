@@ -12,9 +12,9 @@ import pytest
 import torch
 
 from offbench.envs.links import MarkovCapacity, make_link
+from offbench.envs.links.interface import LOST, InstantLink
 from offbench.envs.links.keyed import keyed_uniform, stream_id
 from offbench.envs.links.mahimahi import capacity_trace, write_mahimahi
-from offbench.envs.links.interface import LOST, InstantLink
 
 E, T = 48, 40
 
@@ -180,6 +180,7 @@ print(out.hexdigest())
 """
 
 
+@pytest.mark.subprocess
 def test_same_plan_in_any_process():
     # Another interpreter with another hash seed than this one (whose seed is random or fixed by
     # the caller) computes the same plans.

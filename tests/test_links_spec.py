@@ -8,9 +8,9 @@ import tomllib
 import pytest
 
 from offbench.envs.links import LINK_NAMES, CongestedLink, LinkSpecError, make_link, network_option, normalise_link_spec
+from offbench.envs.links.interface import InstantLink
 from offbench.envs.links.mahimahi import write_mahimahi
 from offbench.envs.links.presets import PRESETS
-from offbench.envs.links.interface import InstantLink
 from offbench.options import OptionError, validate_options
 
 

@@ -24,7 +24,7 @@ REWARDS = {**REWARD_PRESETS, "custom": CUSTOM}
 LOSS_NAMES = ("zero-one", "cross-entropy")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _loss(loss_name: str, pred: int, conf: float, label: int, num_classes: int) -> float:
     # Same dtypes as the env's caches: int64 predictions, float32 confidences.
     out = LOSSES[loss_name](
@@ -198,7 +198,7 @@ class Reference:
     def optimum(self) -> float:
         """Exact optimum by memoised search over the simulator's own states (longer episodes)."""
 
-        @functools.lru_cache(maxsize=None)
+        @functools.cache
         def best(state: State) -> float:
             if self.done(state):
                 return 0.0

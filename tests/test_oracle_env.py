@@ -226,7 +226,7 @@ def test_oracle_policy_through_collector_earns_dp_value(protocol):
         bank.label[rows], bank.robot_pred[rows], bank.robot_conf[rows], bank.cloud_pred[rows],
         bank.cloud_conf[rows], budgets, reward=env.reward_model, num_classes=4, protocol=protocol,
     )
-    for trial, part in frame.groupby("trial"):
+    for _trial, part in frame.groupby("trial"):
         assert torch.allclose(torch.tensor(part["return"].to_numpy()), dp.value, atol=1e-3)
 
 
@@ -243,6 +243,7 @@ def test_oracle_needs_privileged_env_and_others_never_read_it():
         assert "privileged" not in keys, entry.id
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", ["Faces-v0", "Faces-Staged-v0"])
 def test_no_policy_beats_the_oracle_on_any_episode(env_id):
     from offbench.pipeline import Cell, run_cell
@@ -268,11 +269,17 @@ def test_no_policy_beats_the_oracle_on_any_episode(env_id):
     assert set(others.algo) == {e.id for e in algo_registry.entries() if not e.learns} - {"oracle"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("protocol", ["paper", "staged"])
 def test_no_policy_beats_the_oracle_with_a_delayed_link(protocol):
     """Every heuristic, and random over seeds, on every episode of a congested Faces env."""
     from offbench.baselines.heuristics import (
-        AllCloudPolicy, AllRobotPolicy, BudgetAwarePolicy, PercentilePolicy, RandomPolicy, ThresholdPolicy,
+        AllCloudPolicy,
+        AllRobotPolicy,
+        BudgetAwarePolicy,
+        PercentilePolicy,
+        RandomPolicy,
+        ThresholdPolicy,
     )
 
     faces = offbench.make_env("Faces-v0", num_traces=20)

@@ -6,13 +6,13 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
-from toy_links import ConstantDelayLink, RandomLink, ScriptedLink, uniform_from_key
 
 from offbench.envs.budget import FixedBudget
 from offbench.envs.links.interface import LOST, InstantLink, LinkPlan, LinkPlanError
 from offbench.envs.offload import OffloadEnv
 from offbench.envs.synthetic import synthetic_bank
 from offbench.envs.traces import TraceBank
+from toy_links import ConstantDelayLink, RandomLink, ScriptedLink, uniform_from_key
 
 
 def _step(env: OffloadEnv, actions) -> TensorDict:

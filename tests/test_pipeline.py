@@ -98,6 +98,8 @@ def test_same_seed_same_tables_and_trials(tmp_path):
     assert (trials[0] == trials[1]).all()
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_same_tables_in_another_process_with_another_hash_seed(tmp_path):
     script = (
         "import sys; from offbench.pipeline import Cell, run_cell; from offbench.evaluation import EvalProtocol;"
@@ -114,6 +116,8 @@ def test_same_tables_in_another_process_with_another_hash_seed(tmp_path):
     pd.testing.assert_frame_equal(tables[0], tables[1])
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_workers_give_the_same_results(tmp_path):
     cells = [_cell("random", seed=1), _cell("all-robot"), _cell("oracle")]
     run_grid(cells, tmp_path / "serial", workers=1)
@@ -123,6 +127,8 @@ def test_workers_give_the_same_results(tmp_path):
     pd.testing.assert_frame_equal(serial, parallel)
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_parallel_runs_start_the_longest_cells_first_and_return_outcomes_in_grid_order(tmp_path):
     from offbench.checking import dispatch_order
 
@@ -340,6 +346,7 @@ def test_resume_reruns_when_the_traces_behind_a_scenario_change(tmp_path):
     assert all("test traces changed" in o.note for o in again), [o.note for o in again]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", ["truncate", "empty", "swap", "delete-run-json", "delete-table"])
 def test_resume_reruns_damaged_results(tmp_path, damage):
     a = run_cell(Cell("Faces-v0", "all-robot", protocol=TINY), tmp_path)

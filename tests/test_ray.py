@@ -14,6 +14,9 @@ from conftest import write_plugin
 
 pytest.importorskip("ray")
 
+#: Ray starts its own processes; the CLI runs in new ones.
+pytestmark = [pytest.mark.slow, pytest.mark.subprocess]
+
 GRID = ["run", "--env", "Faces-v0", "--algo", "random,all-cloud", "--seeds", "0,1", "--num-traces", "3",
         "--trials", "2", "--budget-fracs", "0.2,1.0", "--quiet"]
 

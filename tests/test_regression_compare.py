@@ -197,6 +197,7 @@ def test_markdown_is_appended(regression, tmp_path):
     assert "| speed | 0.500 | 1.000 |" in text and "**REGRESSED**" in text
 
 
+@pytest.mark.subprocess
 def test_runs_as_a_module_from_the_repository_root(tmp_path):
     from_root = subprocess.run(
         [sys.executable, "-m", "benchmarks.regression.compare", str(tmp_path / "absent.json")],

@@ -201,6 +201,7 @@ def test_load_results_keeps_sound_runs_and_says_what_it_left_out(tmp_path):
     assert failed == results.failed
 
 
+@pytest.mark.slow
 def test_two_configurations_of_a_policy_are_never_pooled(tmp_path):
     """A directory holding a policy under two configurations (an earlier budget beside the
     current one) scores them as two policies, named by what differs; seeds of one
@@ -377,6 +378,7 @@ def _stable_lines(path: Path, out_dir: Path) -> list[str]:
     return [line for line in text.splitlines() if not line.startswith("- report made by offbench")]
 
 
+@pytest.mark.slow
 def test_same_seed_same_report(results, report, tmp_path):
     again = write_report(results, tmp_path / "again", seed=0, reps=REPS)
     assert _stable_lines(again / "leaderboard.md", again) == _stable_lines(report / "leaderboard.md", report)
@@ -386,6 +388,7 @@ def test_same_seed_same_report(results, report, tmp_path):
 
 
 # ------------------------------------------------------------------------- blocks
+@pytest.mark.slow
 def test_protocols_and_env_options_are_separate_blocks(tmp_path):
     # One env under two protocols and, in the first, two env option sets: three blocks, each with
     # its own references, never pooled.
@@ -600,6 +603,8 @@ def test_env_without_references_says_how_to_add_them(results, tmp_path, capsys):
            f"--trials 2 --out {copy}")
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_exit_status_from_the_console(tmp_path):
     done = subprocess.run([sys.executable, "-m", "offbench.cli", "report", str(tmp_path)], capture_output=True, text=True)
     assert done.returncode == 2

@@ -189,6 +189,8 @@ def test_block_label():
     assert scores.block_label("E-v0", '{"a":1}', "4x[0.5]x1") == 'E-v0 {"a":1}, protocol 4x[0.5]x1'
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_same_numbers_in_another_process_with_another_hash_seed(tmp_path):
     import os
     import subprocess

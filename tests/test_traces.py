@@ -275,6 +275,8 @@ print(synthetic_bank(num_traces=6, horizon=9, seed=11).digest())
 """
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_digest_is_the_same_in_any_process():
     expected = synthetic_bank(num_traces=6, horizon=9, seed=11).digest()
     procs = [

@@ -45,6 +45,7 @@ def tiny_video(tmp_path_factory) -> Path:
     return path
 
 
+@pytest.mark.slow
 @needs_extra
 def test_builder_runs_the_real_models_and_the_command_replays(tmp_path, tiny_video):
     labels = tmp_path / "labels.csv"
@@ -104,6 +105,8 @@ def test_real_frames_of_a_bundled_clip(tmp_path):
     assert 36 <= boxes[3] <= 288  # a face box at least an eighth of the 288-row working frame
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_missing_extra_is_a_one_line_error(tmp_path):
     code = (
         "import sys\n"

@@ -6,7 +6,6 @@ import itertools
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -120,6 +119,8 @@ def test_env_specs_and_splits(split, bank):
     assert "cloud_dist" in env.observation_names
 
 
+@pytest.mark.slow
+@pytest.mark.subprocess
 def test_video_v0_needs_none_of_the_video_extra():
     code = (
         "import sys\n"

@@ -1,5 +1,5 @@
-# The same as .ci/run, on GitHub: the tests, then the fast regression benchmarks judged against
-# the committed baseline (docs/ci.md), with the comparison table in the job summary.
+# The same as .ci/run, on GitHub: ruff, the tests, then the fast regression benchmarks judged
+# against the committed baseline (docs/ci.md), with the comparison table in the job summary.
 name: CI
 
 on:
@@ -29,6 +29,9 @@ jobs:
         run: |
           python -m pip install --upgrade pip
           pip install -e ".[test]" --extra-index-url https://download.pytorch.org/whl/cpu
+
+      - name: Lint
+        run: ruff check --output-format=github .
 
       - name: Tests
         run: python -m pytest
