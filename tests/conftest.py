@@ -8,6 +8,7 @@ offbench in new processes. docs/ci.md gives their times.
 
 from __future__ import annotations
 
+import os
 import sys
 import textwrap
 from collections.abc import Iterator
@@ -22,6 +23,8 @@ torch.set_num_threads(1)
 #: It falls back on ``XDG_CACHE_HOME``, the cache root of matplotlib, torch and most other
 #: libraries, which the session moves too.
 CACHE_VARIABLE = "OFFBENCH_CACHE_DIR"
+#: A directory the session's caches go to instead of a fresh temporary one (never the user's cache).
+TEST_CACHE_VARIABLE = "OFFBENCH_TEST_CACHE_DIR"
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -34,8 +37,12 @@ def hermetic_caches(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
 
     ``offbench run`` ends by writing a report (seconds of figures each time); the suite's runs
     skip it (``OFFBENCH_NO_REPORT``) but those of tests/test_first_hour.py, which test it.
+
+    ``OFFBENCH_TEST_CACHE_DIR`` names another directory to use instead (CI passes the one its
+    regression benchmarks then read, so that a fresh machine builds the LIDAR banks once).
     """
-    root = tmp_path_factory.mktemp("caches")
+    chosen = os.environ.get(TEST_CACHE_VARIABLE, "").strip()
+    root = Path(chosen).resolve() if chosen else tmp_path_factory.mktemp("caches")
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv(CACHE_VARIABLE, str(root / "offbench"))
         patch.setenv("XDG_CACHE_HOME", str(root / "xdg"))
