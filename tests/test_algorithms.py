@@ -423,6 +423,7 @@ def test_env_minibatches_cover_every_env_once_and_refuse_too_many():
         list(env_minibatches(10, 11, generator))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", LEARNERS)
 @pytest.mark.parametrize("env_id", ENVS)
 def test_learned_policies_never_take_masked_actions(algo, env_id):

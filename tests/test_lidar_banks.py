@@ -155,6 +155,7 @@ def test_a_users_scan_table_goes_through_the_same_path(tiny_table, tmp_path):
     assert len(read_scan_table(csv)) == len(tiny_table)
 
 
+@pytest.mark.slow
 def test_a_directory_of_point_clouds_gives_the_same_features(tiny_table, tmp_path):
     cfg, table = TINY, tiny_table
     spec, rows = ScannerSpec(), []
@@ -206,6 +207,7 @@ def test_bad_configs_and_sources_are_refused(tmp_path):
         build_scan_table(TINY, scans=tmp_path, use_cache=False)
 
 
+@pytest.mark.slow
 def test_default_streets_are_balanced():
     # The ground truth alone (no scans): the default world on a few drives.
     cfg = LidarDataConfig()

@@ -180,6 +180,7 @@ print(out.hexdigest())
 """
 
 
+@pytest.mark.slow
 @pytest.mark.subprocess
 def test_same_plan_in_any_process():
     # Another interpreter with another hash seed than this one (whose seed is random or fixed by

@@ -99,6 +99,7 @@ def _valid_sequence_returns(make_env, row: int, budget: int, link_key: int) -> t
     return torch.cat(returns), sequences
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("protocol,horizon", [("paper", 7), ("staged", 4)])
 @pytest.mark.parametrize("reward_name", ["paper-code", "paper-text"])
 @pytest.mark.parametrize("link", sorted(LINKS))

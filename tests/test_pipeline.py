@@ -330,6 +330,7 @@ def _run_json(outcome):
     return json.loads((outcome.run_dir / "run.json").read_text())
 
 
+@pytest.mark.slow
 def test_resume_reruns_when_the_traces_behind_a_scenario_change(tmp_path):
     from offbench.cli import main
 

@@ -45,7 +45,6 @@ def tiny_video(tmp_path_factory) -> Path:
     return path
 
 
-@pytest.mark.slow
 @needs_extra
 def test_builder_runs_the_real_models_and_the_command_replays(tmp_path, tiny_video):
     labels = tmp_path / "labels.csv"
