@@ -53,6 +53,7 @@ def test_specs_hold_with_every_link(env_id):
     assert described["name"] == ("cellular" if env_id == "Lidar-Shared-v0" else "wifi")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", algo_registry.ids())
 @pytest.mark.parametrize("env_id", IDS)
 def test_every_registered_policy_runs_on_a_tiny_lidar_env(tmp_path, env_id, algo):

@@ -390,6 +390,7 @@ def test_staged_with_a_link_matches_brute_force(kind: str, loss: str, reward_nam
         _check_against_brute_force(traces, reward, 3, "staged", init, random_plans(horizon, 3, seed + horizon, kind))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("protocol,init", [("paper", False), ("staged", False), ("staged", True)])
 @pytest.mark.parametrize("kind", ["instant", "both"])
 def test_longer_episodes_with_a_link_match_memoised_search(protocol: str, init: bool, kind: str) -> None:
@@ -429,6 +430,7 @@ def test_delays_and_losses_cost_something() -> None:
             assert (slow.value < fast.value - 1e-9).any()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("protocol,init", [("paper", False), ("staged", False), ("staged", True)])
 @pytest.mark.parametrize("loss", LOSS_NAMES)
 def test_longer_episodes_match_memoised_search(protocol: str, init: bool, loss: str) -> None:
