@@ -116,7 +116,8 @@ def make_grid(
     """The grid a run means: a file or :class:`Grid`, then each given argument overrides its value.
 
     With no grid and neither ``envs`` nor ``algos``, it is the default benchmark: every policy on
-    both Faces envs, seeds 0, 1, 2, with the quick training budget (unless ``quick=False``).
+    both Faces envs, seeds 0, 1, 2, with the quick training budget (unless ``quick=False``), into
+    ``results/default`` as ``benchmarks/grids/default.toml`` (other runs: ``results``).
 
     Raises:
         GridError: for a bad value (one line).
@@ -129,7 +130,7 @@ def make_grid(
         default = envs is None and algos is None
         # The default benchmark uses every CPU the process may use; a run of chosen ids one process.
         base = Grid(seeds=[0, 1, 2], budget="quick" if default else "default",
-                    workers=available_cpus() if default else 1)
+                    workers=available_cpus() if default else 1, out="results/default" if default else "results")
     if envs is not None:
         base.envs = list(envs)
     if algos is not None:
@@ -266,11 +267,13 @@ def execute(
     resume: bool = True,
     progress: bool = False,
     on_done: Callable[[CellOutcome], None] | None = None,
+    on_start: Callable[[Cell], None] | None = None,
 ) -> RunResult:
-    """Run a checked plan and collect its episodes."""
+    """Run a checked plan and collect its episodes (``on_start`` is called with each cell as it
+    starts, ``on_done`` with each outcome as it completes)."""
     outcomes = run_grid(
         plan.cells, plan.out, workers=plan.workers, resume=resume, on_done=on_done, progress=progress,
-        executor=plan.executor, address=plan.address,
+        executor=plan.executor, address=plan.address, on_start=on_start,
     )
     frames = []
     for outcome in outcomes:

@@ -2,12 +2,14 @@
 
 Exit status: 0 on success, 1 when some cells failed (the others are kept) or a re-evaluation
 differs, 2 on bad input: one line on stderr, before any work starts, never a traceback (``--debug``
-shows it).
+shows it). ``offbench run`` ends by writing its results directory's report; a report that cannot be
+written is one line naming the command that writes it, and does not change the exit status.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import difflib
 import os
 import signal
@@ -20,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from offbench.errors import user_message
-from offbench.schema import RUN_FILE, WEIGHTS_FILE
+from offbench.schema import WEIGHTS_FILE
 
 # Each command imports the modules it needs when it runs, so that ``offbench --help`` and a bad
 # flag answer at once instead of after importing torch, TorchRL and pandas.
@@ -187,49 +189,52 @@ def _training_text(row) -> str:
     return text
 
 
-def _budget_line(grid: Any, learners: list[str]) -> str:
-    """The run header's line on the learners' training budget (a learner's own ``frames`` or
-    ``time_limit`` option, which wins over the grid's budget, is named too)."""
-    own = [f"{a}.{k}={_number(grid.algo_options[a][k])}" for a in learners for k in ("frames", "time_limit")
-           if k in grid.algo_options.get(a, {})]
-    return _budget_text(grid, learners) + (f" ({', '.join(own)} from the algorithm options)" if own else "")
+#: A message printed as one line: never wrapped, no markup or highlighting of its text.
+_LINE = {"markup": False, "highlight": False, "soft_wrap": True}
 
 
-def _number(value: Any) -> str:
-    """``value`` with thousands separators when it is a number (``none`` for no limit)."""
-    if value is None:
-        return "none"
-    return f"{value:,}" if isinstance(value, (int, float)) and not isinstance(value, bool) else str(value)
+def _write_run_report(console: Any, out: Path, skip: str | None) -> None:
+    """The last line of a run: its results directory's report, written into ``out/report``, or
+    the one command that writes it. The report only reads the results (and writes each of its
+    own files atomically), so it cannot change them; a report that fails says why in one line and
+    leaves the exit status to the cells (docs/results.md)."""
+    import shlex
 
+    command = shlex.join(["offbench", "report", str(out)])
+    if skip:
+        console.print(f"report not written ({skip}); write it with: {command}", **_LINE)
+        return
+    try:
+        from offbench.report import write_report
 
-def _budget_text(grid: Any, learners: list[str]) -> str:
-    if grid.budget == "quick":
-        frames = ", ".join(f"{a} {_number(grid.cell_algo_options(a).get('frames', 0))}" for a in learners)
-        extra = {k: v for k, v in grid.train.items() if k != "frames"}
-        budget = f"the QUICK budget (frames: {frames}" + "".join(f"; {k}={v:,}" for k, v in sorted(extra.items())) + ")"
-        hint = "; for each algorithm's full budget drop --quick (or run benchmarks/grids/full.toml)"
-    elif grid.train:
-        budget = f"a custom budget ({', '.join(f'{k}={v:,}' for k, v in sorted(grid.train.items()))}; the rest their defaults)"
-        hint = ""
-    else:
-        budget = "their full default budgets (algorithms/configs/<algo>.toml)"
-        hint = "; --quick trains each for its quick budget (AlgoEntry.quick_frames, about a minute)"
-    return f"learning algorithms ({', '.join(learners)}) train with {budget}{hint}"
+        with console.status(f"writing the report of {out} ...") if console.is_terminal else contextlib.nullcontext():
+            path = write_report(out, command=command)
+    except KeyboardInterrupt:
+        console.print(f"report interrupted; write it with: {command}", **_LINE)
+        return
+    except Exception as exc:
+        console.print(f"report not written: {user_message(exc)}; write it with: {command}", **_LINE)
+        return
+    console.print(f"report of every finished run in {out}: {path}/index.html (and leaderboard.md, PNG figures)",
+                  **_LINE)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from offbench import api
     from offbench.executors import quiet_torchrl
+    from offbench.progress import RunProgress, budget_lines
     from offbench.registry import algo_registry, env_registry
 
     quiet_torchrl()
     # Logs and CI have no terminal width; a fixed one keeps the table readable there.
     console = Console(width=None if sys.stdout.isatty() else 160)
     kwargs = _grid_arguments(args)
-    plan = api.plan(args.grid, yes=args.yes, executor=args.executor, address=args.address, **kwargs)
+    checking = console.status("checking the grid (ids, options, the traces of every split)") \
+        if console.is_terminal and not args.quiet else contextlib.nullcontext()
+    with checking:
+        plan = api.plan(args.grid, yes=args.yes, executor=args.executor, address=args.address, **kwargs)
     requested = set(plan.requested)
     n_refs = sum(1 for c in plan.cells if c.cell.algo not in requested)
     grid = plan.grid
@@ -244,44 +249,36 @@ def _cmd_run(args: argparse.Namespace) -> int:
             console.print(f"  note: 'all' leaves out the broken algorithm {name!r}: {reason}")
     learners = [a for a in grid.algo_ids() if algo_registry.get(a).learns]
     if learners:
-        console.print(_budget_line(grid, learners))
+        for line in budget_lines(grid, learners):
+            console.print(line, **_LINE)
 
     if plan.executor == "ray":
         where = f"the Ray cluster at {plan.address}" if plan.address else f"a local Ray with {plan.workers} CPU(s)"
         console.print(f"executor: ray, on {where}; every node must see {plan.out}")
     elif plan.workers > 1 and len(plan.cells) > 1:
-        console.print(f"{min(plan.workers, len(plan.cells))} worker processes, longest cells first "
-                      "(--workers 1 for one process with progress bars)")
-    progress_bars = plan.workers == 1 and plan.executor == "local" and not args.quiet
+        console.print(f"{min(plan.workers, len(plan.cells))} worker processes, longest cells first")
+    display = RunProgress(console, plan.cells, workers=plan.workers, quiet=args.quiet)
+    # Training's own bars (tqdm, on stderr) only where no live display shares the terminal.
+    progress_bars = (not display.live and not args.quiet and plan.workers == 1 and plan.executor == "local"
+                     and sys.stderr.isatty())
     started = time.perf_counter()
-    with Progress(
-        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-        console=console, transient=False, disable=args.quiet,
-    ) as progress:
-        task = progress.add_task("cells", total=len(plan.cells))
-
-        def on_done(outcome) -> None:
-            progress.advance(task)
-            if outcome.status == "skipped":
-                tag = "skipped (finished before)"
-            elif outcome.status == "ok":
-                tag = f"done in {outcome.seconds:.1f} s" + (f" (rerun: {outcome.note})" if outcome.note else "")
-            else:
-                where = f" (see {RUN_FILE})" if (outcome.run_dir / RUN_FILE).exists() and not outcome.kept_previous else ""
-                tag = f"FAILED{where}: {outcome.error}" + (f"; {outcome.note}" if outcome.note else "")
-            if not args.quiet or outcome.status == "failed":
-                progress.console.print(f"  {outcome.cell.run_id}: {tag}")
-
-        result = api.execute(plan, resume=not args.no_resume, progress=progress_bars, on_done=on_done)
+    with display:
+        result = api.execute(plan, resume=not args.no_resume, progress=progress_bars, on_done=display.done,
+                             on_start=display.start)
     console.print(f"finished in {time.perf_counter() - started:.1f} s; results in {plan.out}/")
     _print_summary(console, result, requested)
     kept = [o for o in result.outcomes if o.kept_previous]
     for outcome in kept:
         console.print(f"  note: {outcome.cell.run_id} failed this time; its previous result is kept and shown")
+    code = 0
     if result.failed:
         console.print(f"{len(result.failed)} cell(s) failed; the others are kept (rerun to retry the failed ones)")
-        return 1
-    return 0
+        code = 1
+    skip = "--no-report" if args.no_report else None
+    if skip is None and os.environ.get("OFFBENCH_NO_REPORT", "") not in ("", "0"):
+        skip = "OFFBENCH_NO_REPORT is set"
+    _write_run_report(console, plan.out, skip)
+    return code
 
 
 # ------------------------------------------------------------------------ evaluate
@@ -424,7 +421,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
     command += ["--out", args.out] if args.out else []
     command += ["--seed", str(args.seed)] if args.seed else []
     out = write_report(args.results_dir, args.out, seed=args.seed, command=shlex.join(command))
-    print(f"wrote the report of {args.results_dir} to {out}/ (leaderboard.md, index.html, PNG figures)")
+    print(f"wrote the report of {args.results_dir} to {out}/ (leaderboard.md, index.html, README.md, PNG figures)")
     return 0
 
 
@@ -446,14 +443,16 @@ def _parser() -> argparse.ArgumentParser:
         help="run a grid of env x policy x seed cells",
         description="Run a grid from a TOML file and/or flags. With no grid file and neither --env nor "
         "--algo, runs the default benchmark: every registered policy on Faces-v0 and Faces-Staged-v0, "
-        "seeds 0,1,2, learners with the quick budget, into ./results. Otherwise learners train with "
-        "their full default budget unless --quick, --frames or --time-limit say otherwise.",
+        "seeds 0,1,2, learners with the quick budget, into results/default (the same grid and place as "
+        "benchmarks/grids/default.toml). Otherwise learners train with their full default budget unless "
+        "--quick, --frames or --time-limit say otherwise, into results. A run ends by writing the report "
+        "of its results directory into OUT/report (--no-report: only name the command that does).",
     )
     run.add_argument("grid", nargs="?", help="grid file (TOML); flags override its values")
     run.add_argument("--env", help="comma-separated env ids (default: Faces-v0,Faces-Staged-v0)")
     run.add_argument("--algo", help="comma-separated algorithm ids, or 'all' (default: all)")
     run.add_argument("--seeds", help="comma-separated seeds (default: 0,1,2)")
-    run.add_argument("--out", help="results directory (default: results)")
+    run.add_argument("--out", help="results directory (default: results/default for the default benchmark, else results)")
     run.add_argument("--workers", help="local worker processes, or the CPUs of a local Ray; auto: every CPU this "
                      "process may use, divided by OFFBENCH_NUM_THREADS (default: auto for the default benchmark, else 1 or the grid file's)")
     run.add_argument("--executor", choices=["local", "ray"], default="local",
@@ -469,7 +468,10 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--algo-opt", action="append", metavar="ALGO.KEY=VALUE", help="algorithm option, e.g. threshold.step=0.1")
     run.add_argument("--no-resume", action="store_true", help="rerun cells that already finished")
     run.add_argument("--yes", action="store_true", help="confirm a grid of more than 1,000 cells or a sweep of more than 1,000 candidates")
-    run.add_argument("--quiet", action="store_true", help="no progress bar or per-cell lines")
+    run.add_argument("--quiet", action="store_true", help="no progress display or per-cell lines (failures still print)")
+    run.add_argument("--no-report", action="store_true",
+                     help="do not write OUT/report at the end (the last line names the command that does; "
+                     "OFFBENCH_NO_REPORT=1 in the environment does the same)")
     run.set_defaults(func=_cmd_run)
 
     evaluate = sub.add_parser(
@@ -515,7 +517,8 @@ def _parser() -> argparse.ArgumentParser:
         "report",
         help="write the leaderboard (Markdown, HTML) and figures of a results directory",
         description="Read every finished run under RESULTS_DIR and write leaderboard.md, index.html "
-        "(self-contained) and PNG figures. What is left out (failed runs, tables without run.json) is listed.",
+        "(self-contained), PNG figures and README.md (what the report holds, in figures). What is left out "
+        "(failed runs, tables without run.json) is listed.",
     )
     report.add_argument("results_dir", metavar="RESULTS_DIR", help="a results directory (offbench run --out)")
     report.add_argument("--out", help="report directory (default: RESULTS_DIR/report)")

@@ -11,6 +11,10 @@ everything it uses from its own seed and writes its run directory itself.
   an existing cluster (then the results directory must be a path every node can see; see
   docs/cluster.md). Ray is the optional ``ray`` extra, imported only when this executor runs.
 
+Besides every outcome, an executor reports when each cell starts (``on_start``), so that a live
+display can show the cells in progress: local workers are given one cell at a time, so a cell
+starts when it is handed to a worker; a Ray task says so through a small queue actor.
+
 A worker that dies (killed, or a plugin that exits its process) fails only its own cell, with the
 reason; the other cells go on.
 """
@@ -22,7 +26,8 @@ import os
 import threading
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -45,6 +50,8 @@ __all__ = [
 Runner = Callable[..., CellOutcome]
 #: Called with each outcome as it completes.
 OnDone = Callable[[CellOutcome], None]
+#: Called with each cell as it starts.
+OnStart = Callable[[Cell], None]
 
 
 class Executor(Protocol):
@@ -59,6 +66,7 @@ class Executor(Protocol):
         resume: bool,
         order: Sequence[int],
         on_done: OnDone | None = None,
+        on_start: OnStart | None = None,
     ) -> dict[int, CellOutcome]:
         """Run every item and return the outcomes by position.
 
@@ -69,6 +77,8 @@ class Executor(Protocol):
             resume: skip cells already finished and unchanged.
             order: positions of ``items`` in the order to start them (where several run at once).
             on_done: called with each outcome as it completes.
+            on_start: called with each cell as it starts (in the calling thread, like
+                ``on_done``).
         """
         ...
 
@@ -102,11 +112,14 @@ class LocalExecutor:
         resume: bool,
         order: Sequence[int],
         on_done: OnDone | None = None,
+        on_start: OnStart | None = None,
     ) -> dict[int, CellOutcome]:
         """See :meth:`Executor.run`."""
         outcomes: dict[int, CellOutcome] = {}
         if self.workers <= 1 or len(items) <= 1:
             for i, item in enumerate(items):
+                if on_start:
+                    on_start(cell_of(item))
                 outcomes[i] = runner(item, out, resume, self.progress)
                 if on_done:
                     on_done(outcomes[i])
@@ -115,20 +128,48 @@ class LocalExecutor:
             max_workers=self.workers, mp_context=get_context("spawn"), initializer=_worker_start,
             initargs=(os.getpid(),),
         )
-        try:
-            futures = {pool.submit(runner, items[i], str(out), resume): i for i in order}
-            for future in as_completed(futures):
-                i = futures[future]
+        waiting = list(order)
+        running: dict[Future, int] = {}
+
+        def died(i: int, exc: BaseException) -> CellOutcome:
+            cell = cell_of(items[i])
+            return CellOutcome(cell, "failed", out / cell.run_id,
+                               error=f"not finished: a worker process died ({type(exc).__name__}); rerun to resume")
+
+        def hand_out(finished: list[CellOutcome]) -> None:
+            # One cell per worker at a time (in ``order``), so the cells in progress are known. The
+            # workers get their next cells first; then the cells that finished are reported, then
+            # the ones that started.
+            started = []
+            while waiting and len(running) < self.workers:
+                i = waiting.pop(0)
                 try:
-                    outcomes[i] = future.result()
-                except Exception as exc:  # a worker that died (e.g. killed) takes its cells with it
-                    cell = cell_of(items[i])
-                    outcomes[i] = CellOutcome(
-                        cell, "failed", out / cell.run_id,
-                        error=f"not finished: a worker process died ({type(exc).__name__}); rerun to resume",
-                    )
+                    running[pool.submit(runner, items[i], str(out), resume)] = i
+                except BrokenProcessPool as exc:  # a worker died: the pool takes no more cells
+                    outcomes[i] = died(i, exc)
+                    finished.append(outcomes[i])
+                    continue
+                started.append(i)
+            for outcome in finished:
                 if on_done:
-                    on_done(outcomes[i])
+                    on_done(outcome)
+            for i in started:
+                if on_start:
+                    on_start(cell_of(items[i]))
+
+        try:
+            hand_out([])
+            while running:
+                done, _ = wait(running, return_when=FIRST_COMPLETED)
+                finished = []
+                for future in done:
+                    i = running.pop(future)
+                    try:
+                        outcomes[i] = future.result()
+                    except Exception as exc:  # a worker that died (e.g. killed) takes its cells with it
+                        outcomes[i] = died(i, exc)
+                    finished.append(outcomes[i])
+                hand_out(finished)
         except BaseException:  # KeyboardInterrupt, SystemExit from SIGTERM, a failing callback
             _stop_pool(pool)
             raise
@@ -209,6 +250,7 @@ class RayExecutor:
         resume: bool,
         order: Sequence[int],
         on_done: OnDone | None = None,
+        on_start: OnStart | None = None,
     ) -> dict[int, CellOutcome]:
         """See :meth:`Executor.run`."""
         ray = require_ray()
@@ -221,24 +263,72 @@ class RayExecutor:
                 options["address"] = self.address
             ray.init(**options)
         try:
-            remote = ray.remote(num_cpus=1, max_retries=0)(runner)
-            pending = {remote.remote(items[i], str(out), resume): i for i in order}
+            notices = _start_notices() if on_start else None
+            remote = ray.remote(num_cpus=1, max_retries=0)(_announce_and_run)
+            pending = {remote.remote(runner, notices, i, items[i], str(out), resume): i for i in order}
             outcomes: dict[int, CellOutcome] = {}
+            announced: set[int] = set()
+
+            def announce() -> None:
+                for i in _drain(notices):
+                    if i not in announced and i not in outcomes:
+                        announced.add(i)
+                        on_start(cell_of(items[i]))
+
             while pending:
-                done, _ = ray.wait(list(pending), num_returns=1)
-                ref = done[0]
-                i = pending.pop(ref)
-                try:
-                    outcomes[i] = ray.get(ref)
-                except Exception as exc:  # the task raised, or its worker died
-                    cell = cell_of(items[i])
-                    outcomes[i] = CellOutcome(cell, "failed", out / cell.run_id, error=_ray_error(exc))
-                if on_done:
-                    on_done(outcomes[i])
+                # Wake up now and then to pass on the tasks that started.
+                done, _ = ray.wait(list(pending), num_returns=1, timeout=0.5 if notices is not None else None)
+                if done:
+                    ref = done[0]
+                    i = pending.pop(ref)
+                    try:
+                        outcomes[i] = ray.get(ref)
+                    except Exception as exc:  # the task raised, or its worker died
+                        cell = cell_of(items[i])
+                        outcomes[i] = CellOutcome(cell, "failed", out / cell.run_id, error=_ray_error(exc))
+                    if on_start and i not in announced:  # finished before its notice was read
+                        announced.add(i)
+                        on_start(cell_of(items[i]))
+                    if on_done:
+                        on_done(outcomes[i])
+                if notices is not None:
+                    announce()
             return outcomes
         finally:
             if started_here:
                 ray.shutdown()
+
+
+def _announce_and_run(runner: Runner, notices: Any, i: int, item: Cell | CheckedCell, out: str, resume: bool) -> CellOutcome:
+    """A Ray task: say that cell ``i`` started (a notice lost is only a display's loss), then run it."""
+    if notices is not None:
+        try:
+            notices.put_nowait(i)
+        except Exception:  # the cell must run whatever happens to its notice
+            pass
+    return runner(item, out, resume)
+
+
+def _start_notices() -> Any:
+    """A queue actor (no CPU of its own) that Ray tasks put their position in when they start,
+    or None if it cannot be made (the run goes on without start notices)."""
+    try:
+        from ray.util.queue import Queue
+
+        return Queue(actor_options={"num_cpus": 0})
+    except Exception:  # a display aid, never a reason to fail a run
+        return None
+
+
+def _drain(notices: Any) -> list[int]:
+    """The positions put in the notice queue since it was last drained."""
+    if notices is None:
+        return []
+    try:
+        size = notices.qsize()
+        return list(notices.get_nowait_batch(size)) if size else []
+    except Exception:  # the queue actor died: no more notices
+        return []
 
 
 def _ray_error(exc: BaseException) -> str:

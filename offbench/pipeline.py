@@ -277,11 +277,14 @@ def run_grid(
     progress: bool = False,
     executor: str = "local",
     address: str | None = None,
+    on_start: Callable[[Cell], None] | None = None,
 ) -> list[CellOutcome]:
     """Run every cell: in this process, in local worker processes, or as Ray tasks.
 
     Results do not depend on ``workers`` or the executor: each cell seeds everything it uses from
-    its own seed, and writes its run directory itself.
+    its own seed, and writes its run directory itself. With ``resume``, a checked cell whose
+    finished result is unchanged is reported skipped at once, before any cell is started, and
+    is given to no worker (a worker would skip it the same way).
 
     Args:
         cells: the cells, ideally checked with :func:`check_cells` (unchecked cells are checked
@@ -295,6 +298,7 @@ def run_grid(
         executor: ``"local"`` or ``"ray"`` (needs the ``ray`` extra); see :mod:`offbench.executors`.
         address: with ``"ray"``, an existing cluster's address (``"auto"`` finds the one
             ``ray start --head`` started); None starts a local Ray for the run.
+        on_start: called with each cell as it starts (progress reporting).
 
     Returns:
         The outcomes, in the order of ``cells``.
@@ -303,9 +307,31 @@ def run_grid(
     items = list(cells)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    outcomes = runner.run(items, out, run_item, resume=resume, order=dispatch_order(items), on_done=on_done)
+    outcomes: dict[int, CellOutcome] = {}
+    if resume:
+        for i, item in enumerate(items):
+            if isinstance(item, CheckedCell) and _unchanged(item, out):
+                outcomes[i] = CellOutcome(item.cell, "skipped", out / item.cell.run_id)
+                if on_done:
+                    on_done(outcomes[i])
+    todo = [i for i in range(len(items)) if i not in outcomes]
+    if todo:
+        rest = [items[i] for i in todo]
+        done = runner.run(rest, out, run_item, resume=resume, order=dispatch_order(rest), on_done=on_done,
+                          on_start=on_start)
+        outcomes.update({todo[k]: outcome for k, outcome in done.items()})
     sweep_staging(out)
     return [outcomes[i] for i in range(len(items))]
+
+
+def _unchanged(item: CheckedCell, out: Path) -> bool:
+    """Whether a checked cell's finished result in ``out`` can be reused as it is (the same test
+    :func:`run_cell` makes before it runs a cell)."""
+    run_dir = out / item.cell.run_id
+    try:
+        return why_stale(read_run(run_dir), item.fingerprint, run_dir, item.cell) is None
+    except Exception:  # an odd run directory: the cell's own run decides, with its reason
+        return False
 
 
 def validate_cells(cells: Iterable[Cell], **kwargs: Any) -> list[Cell]:

@@ -96,20 +96,26 @@ def test_a_bad_quick_budget_is_refused_at_registration(bad):
         replace(algo_registry.get("all-robot"), id="plugin-policy", quick_frames=1000)
 
 
-def test_the_run_header_names_every_learners_quick_frames():
-    from offbench.cli import _budget_line
+def _budget_line(grid, learners):
+    from offbench.progress import budget_lines
 
+    return "\n".join(budget_lines(grid, learners))
+
+
+def test_the_run_header_names_every_learners_quick_frames():
     quick = api.make_grid(envs=["Faces-v0"], algos=LEARNERS, quick=True)
     line = _budget_line(quick, LEARNERS)
-    expected = ", ".join(f"{a} {quick_train(algo_registry.get(a))['frames']:,}" for a in LEARNERS)
-    assert f"the QUICK budget (frames: {expected})" in line
+    assert line.startswith("learning algorithms train with the QUICK budget")
+    width = max(map(len, LEARNERS))
+    for a in LEARNERS:  # one learner per line, so the list never breaks inside a line
+        assert f"\n  {a:<{width}}  {quick_train(algo_registry.get(a))['frames']:,} frames" in line
     capped = api.make_grid(envs=["Faces-v0"], algos=LEARNERS, quick=True, time_limit=50.0)
-    assert "; time_limit=50.0)" in _budget_line(capped, LEARNERS)
+    assert "the QUICK budget; time_limit=50.0 (" in _budget_line(capped, LEARNERS)
     assert "full default budgets" in _budget_line(api.make_grid(envs=["Faces-v0"], algos=LEARNERS), LEARNERS)
     # A learner's own frames option wins over the grid's budget, and the header says so.
     own = api.make_grid(envs=["Faces-v0"], algos=LEARNERS, quick=True, algo_options={LEARNERS[0]: {"frames": 12_345}})
     line = _budget_line(own, LEARNERS)
-    assert f"{LEARNERS[0]} 12,345" in line and f"({LEARNERS[0]}.frames=12,345 from the algorithm options)" in line
+    assert f"  {LEARNERS[0]:<{width}}  12,345 frames ({LEARNERS[0]}.frames=12,345 from the algorithm options)" in line
     own = api.make_grid(envs=["Faces-v0"], algos=LEARNERS, algo_options={LEARNERS[0]: {"frames": 12_345}})
     assert f"({LEARNERS[0]}.frames=12,345 from the algorithm options)" in _budget_line(own, LEARNERS)
     no_cap = api.make_grid(envs=["Faces-v0"], algos=LEARNERS, quick=True, algo_options={LEARNERS[0]: {"time_limit": None}})

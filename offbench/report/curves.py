@@ -39,7 +39,8 @@ def read_curve(path: Path, seed: int) -> SeedCurve | str:
     missing = [c for c in TRAIN_COLUMNS if c not in curve]
     if missing:
         return f"{path} lacks column(s) {', '.join(missing)}"
-    curve = curve[list(TRAIN_COLUMNS)].apply(pd.to_numeric, errors="coerce")
+    # As floats: a train.csv of a header only (no episode ended) reads back as text columns.
+    curve = curve[list(TRAIN_COLUMNS)].apply(pd.to_numeric, errors="coerce").astype(float)
     curve = curve[np.isfinite(curve["frames"])].sort_values("frames", kind="stable")
     # Batches where no episode ended carry the last value; before the first one there is none.
     curve["mean_return"] = curve["mean_return"].replace([np.inf, -np.inf], np.nan).ffill()

@@ -10,13 +10,15 @@ from offbench.atomic import atomic_write_bytes, atomic_write_text
 from offbench.report.analysis import analyse
 from offbench.report.document import document
 from offbench.report.figures import Plots, block_figures, plotting
+from offbench.report.holdings import HOLDINGS_FILE, holdings
 from offbench.report.loading import check_out_dir, load
 from offbench.report.render import to_html, to_markdown
 
 __all__ = ["REPORT_FILES", "write_report"]
 
-#: The two documents every report holds (figures come beside them).
-REPORT_FILES = ("leaderboard.md", "index.html")
+#: The documents every report holds (figures come beside them): the leaderboard as Markdown and
+#: as HTML, and what the report holds, in figures (:mod:`offbench.report.holdings`).
+REPORT_FILES = ("leaderboard.md", "index.html", HOLDINGS_FILE)
 
 
 def write_report(
@@ -38,7 +40,8 @@ def write_report(
         reps: bootstrap resamples per interval.
 
     Returns:
-        The report directory, holding ``leaderboard.md``, ``index.html`` and the PNG figures.
+        The report directory, holding ``leaderboard.md``, ``index.html``, the PNG figures and
+        ``README.md`` (what the report holds, in figures).
 
     Raises:
         ReportError: for a missing or empty results directory, an ``out_dir`` that is a file,
@@ -67,4 +70,5 @@ def write_report(
         atomic_write_bytes(out / fig.name, fig.png)
     atomic_write_text(out / "leaderboard.md", to_markdown(blocks))
     atomic_write_text(out / "index.html", to_html(blocks))
+    atomic_write_text(out / HOLDINGS_FILE, holdings(analysis, command=command, figures=[fig.name for fig in figures]))
     return out
