@@ -121,8 +121,13 @@ class Link(ABC):
         return False
 
     def describe(self) -> dict[str, Any]:
-        """Parameters, formulas and the sources of the default values (for metadata and docs)."""
-        return {"name": self.name, "step_seconds": self.step_seconds}
+        """Parameters, formulas and the sources of the default values (for metadata and docs).
+
+        Every link's description holds at least ``name``, ``step_seconds``, ``instant`` and
+        ``spec``: the normalised spec :func:`~offbench.envs.links.spec.make_link` rebuilds the
+        link from (None for a link that was not built from a spec).
+        """
+        return {"name": self.name, "step_seconds": self.step_seconds, "instant": self.instant, "spec": None}
 
 
 class InstantLink(Link):
@@ -138,3 +143,10 @@ class InstantLink(Link):
     @property
     def instant(self) -> bool:
         return True
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            **super().describe(),
+            "spec": {"name": "instant"},
+            "formulas": ["arrival[t] = t", "free_at[t] = t + 1 (the env keeps no link state: never busy)"],
+        }
