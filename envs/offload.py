@@ -646,7 +646,16 @@ class OffloadEnv(EnvBase):
 
     # --------------------------------------------------------------- metadata
     def describe(self) -> dict[str, Any]:
-        """How this env turns a trace into returns (stored in traces files and run.json)."""
+        """How this env turns a trace into returns (stored in traces files and run.json).
+
+        One layout for every scenario (docs/dynamics.md, "What a traces file holds"): ``link``
+        always holds ``name``, ``step_seconds``, ``instant`` and ``spec`` (the normalised spec
+        ``make_link`` rebuilds it from, or None); ``payload_bytes`` is the bytes every request
+        uploads, or None when ``payload_per_step`` says the bank's ``payload_bytes`` gives them.
+        """
+        link = {"name": self.link.name, "step_seconds": self.link.step_seconds, "spec": None, **self.link.describe()}
+        link["instant"] = self.instant_link
+        per_step = self._payload_flat is not None
         return {
             "env_id": self.env_id,
             "protocol": self.protocol,
@@ -655,8 +664,9 @@ class OffloadEnv(EnvBase):
             "budget_fracs": list(self.budget_fracs),
             "budget_rule": "N_budget = round(budget_frac * T)",
             "budget_model": self.budget_model.describe(),
-            "link": self.link.describe(),
-            "payload_bytes": "per step (bank)" if self._payload_flat is not None else self._payload_const,
+            "link": link,
+            "payload_per_step": per_step,
+            "payload_bytes": None if per_step else float(self._payload_const),
             "initial_cloud_label": self.initial_cloud_label,
             "observation_names": list(self.observation_names),
             "dynamics": "docs/dynamics.md",

@@ -193,6 +193,28 @@ class TraceBank:
         }
         return replace(self, provenance=dict(self.provenance), **tensors, **optional)
 
+    def rows_of(self, trace_ids: Any) -> torch.Tensor:
+        """The bank rows that hold the given trace ids: what ``OffloadEnv.set_schedule`` takes.
+
+        Row ``r`` holds trace ``trace_ids[r]``; a bank read from a traces file has its traces in
+        increasing trace id order, a scenario's own bank in the order its data source gives.
+
+        Args:
+            trace_ids: trace ids (an int, a sequence or a tensor).
+
+        Returns:
+            ``[M]`` int64 rows, in the order of ``trace_ids``.
+
+        Raises:
+            ValueError: naming the first id the bank does not hold.
+        """
+        wanted = torch.as_tensor(trace_ids, dtype=torch.int64).reshape(-1)
+        position = {int(t): i for i, t in enumerate(self.trace_ids.tolist())}
+        missing = [t for t in wanted.tolist() if t not in position]
+        if missing:
+            raise ValueError(f"trace id {missing[0]} is not in this bank ({self.num_traces} traces)")
+        return torch.tensor([position[t] for t in wanted.tolist()], dtype=torch.int64)
+
     @property
     def horizon(self) -> int:
         """Steps per trace ``T``."""
