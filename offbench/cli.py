@@ -225,6 +225,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from offbench import api
     from offbench.executors import quiet_torchrl
     from offbench.progress import RunProgress, budget_lines
+    from offbench.provenance import library_versions
+    from offbench.published import version_drift
     from offbench.registry import algo_registry, env_registry
 
     quiet_torchrl()
@@ -267,6 +269,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
                              on_start=display.start)
     console.print(f"finished in {time.perf_counter() - started:.1f} s; results in {plan.out}/")
     _print_summary(console, result, requested)
+    drift = version_drift(library_versions(), "this run")
+    if drift:
+        console.print(drift, **_LINE)
     kept = [o for o in result.outcomes if o.kept_previous]
     for outcome in kept:
         console.print(f"  note: {outcome.cell.run_id} failed this time; its previous result is kept and shown")
@@ -422,7 +427,27 @@ def _cmd_report(args: argparse.Namespace) -> int:
     command += ["--seed", str(args.seed)] if args.seed else []
     out = write_report(args.results_dir, args.out, seed=args.seed, command=shlex.join(command))
     print(f"wrote the report of {args.results_dir} to {out}/ (leaderboard.md, index.html, README.md, PNG figures)")
+    drift = _recorded_drift(args.results_dir)
+    if drift:
+        print(drift)
     return 0
+
+
+def _recorded_drift(results_dir: str) -> str | None:
+    """The one line saying which recorded library versions of a results directory's runs differ
+    from the published leaderboards' (None when they agree or nothing is recorded)."""
+    import json
+
+    from offbench.published import version_drift
+    from offbench.schema import RUN_FILE
+
+    recorded = []
+    for path in sorted(Path(results_dir).glob(f"*/{RUN_FILE}")):
+        try:
+            recorded.append(json.loads(path.read_text()).get("versions") or {})
+        except (OSError, ValueError, AttributeError):
+            continue  # load_results has already said what it left out
+    return version_drift(recorded, "these results") if recorded else None
 
 
 # ---------------------------------------------------------------------------- main

@@ -21,14 +21,16 @@ jobs:
         with:
           python-version: "3.11"
           cache: pip
-          cache-dependency-path: pyproject.toml
+          cache-dependency-path: |
+            pyproject.toml
+            reports/constraints.txt
 
       - name: Install offbench with its test extra
         # The extra index serves CPU-only torch wheels: the same torch without gigabytes of CUDA
         # libraries that a CPU-only runner never loads.
         run: |
           python -m pip install --upgrade pip
-          pip install -e ".[test]" --extra-index-url https://download.pytorch.org/whl/cpu
+          pip install -e ".[test]" -c reports/constraints.txt --extra-index-url https://download.pytorch.org/whl/cpu
 
       - name: Lint
         run: ruff check --output-format=github .

@@ -17,6 +17,7 @@ import pandas as pd
 
 from offbench.errors import first_line
 from offbench.provenance import versions
+from offbench.published import version_drift
 from offbench.report.analysis import CONFIDENCE, Analysis, BlockResult, CapacitySweep
 from offbench.report.render import Block, Table
 
@@ -278,6 +279,9 @@ def _provenance(analysis: Analysis, command: str) -> list[Block]:
     items.append("runs made with (from their run.json): " + "; ".join(
         f"{k} {_distinct([v.get(k) for v in recorded])}" for k in keys
     ))
+    drift = version_drift(recorded, "these runs") if recorded else None
+    if drift:
+        items.append(drift.removeprefix("note: "))
     episodes = results.episodes
     seeds = sorted(set(episodes["seed"].tolist()))
     items.append(

@@ -1,0 +1,65 @@
+"""The library versions that made the published leaderboards (``reports/``), and the one line that
+says when other versions made a run or a report.
+
+A learner's weights, and so its row of a leaderboard, depend on the torch release (the baselines'
+rows do not), so numbers made with other versions are not the published ones even with the same
+code and seeds. ``reports/constraints.txt`` pins the whole environment for installing;
+:data:`PUBLISHED_VERSIONS` is the part of it that run.json records, shipped inside the package so
+that an installed offbench can compare without the repository. tests/test_published.py checks that
+the two agree and that both committed leaderboards were made with these versions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+__all__ = ["PUBLISHED_VERSIONS", "CONSTRAINTS_FILE", "public_version", "version_drift"]
+
+#: The versions run.json records for every run of reports/default and reports/full (python: its
+#: major.minor is compared, as patch releases do not change offbench's numbers).
+PUBLISHED_VERSIONS: dict[str, str] = {
+    "torch": "2.15.0",
+    "torchrl": "0.14.1",
+    "tensordict": "0.14.3",
+    "numpy": "2.4.6",
+    "pandas": "3.1.2",
+    "python": "3.11.7",
+}
+
+#: Where the full pin set lives, relative to the repository root.
+CONSTRAINTS_FILE = "reports/constraints.txt"
+
+
+def public_version(name: str, version: Any) -> str:
+    """The part of a version that is compared: no local label (``2.15.0+cu132`` -> ``2.15.0``; the
+    CPU and CUDA builds of one torch release compute the same CPU numbers), and for python only
+    major.minor."""
+    text = str(version).split("+", 1)[0]
+    if name == "python":
+        text = ".".join(text.split(".")[:2])
+    return text
+
+
+def version_drift(recorded: Mapping[str, Any] | Iterable[Mapping[str, Any]], what: str = "these results") -> str | None:
+    """One line naming every library whose version differs from the published leaderboards', or
+    None when all agree.
+
+    Args:
+        recorded: one ``{library: version}`` mapping (run.json's ``versions``, or
+            :func:`offbench.provenance.library_versions`), or several (one per run: every version
+            any of them used is named).
+        what: what was made with them, for the message ("this run", "these results").
+    """
+    mappings = [recorded] if isinstance(recorded, Mapping) else list(recorded)
+    differ = []
+    for name, published in PUBLISHED_VERSIONS.items():
+        used = sorted({public_version(name, m[name]) for m in mappings if m.get(name) is not None})
+        want = public_version(name, published)
+        if used and used != [want]:
+            differ.append(f"{name} {'/'.join(used)} (published: {want})")
+    if not differ:
+        return None
+    return (f"note: {what} used other library versions than the published leaderboards in reports/: "
+            f"{', '.join(differ)}; learners' rows may differ from them (install with "
+            f"`pip install -e . -c {CONSTRAINTS_FILE}` to reproduce them)")
