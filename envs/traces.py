@@ -208,12 +208,12 @@ class TraceBank:
         Raises:
             ValueError: naming the first id the bank does not hold.
         """
-        wanted = torch.as_tensor(trace_ids, dtype=torch.int64).reshape(-1)
+        wanted = np.asarray(trace_ids, dtype=np.int64).reshape(-1).tolist()
         position = {int(t): i for i, t in enumerate(self.trace_ids.tolist())}
-        missing = [t for t in wanted.tolist() if t not in position]
+        missing = [t for t in wanted if t not in position]
         if missing:
             raise ValueError(f"trace id {missing[0]} is not in this bank ({self.num_traces} traces)")
-        return torch.tensor([position[t] for t in wanted.tolist()], dtype=torch.int64)
+        return torch.tensor([position[t] for t in wanted], dtype=torch.int64)
 
     @property
     def horizon(self) -> int:
