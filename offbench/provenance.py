@@ -34,6 +34,7 @@ __all__ = [
     "normalised_source",
     "versions",
     "library_versions",
+    "cpu_description",
     "git_commit",
 ]
 
@@ -273,11 +274,27 @@ def versions() -> dict[str, Any]:
         "pandas": pandas.__version__,
         "python": platform.python_version(),
         "platform": platform.platform(),
+        "cpu": cpu_description(),
         "git_commit": git_commit(),
     }
 
 
+def cpu_description() -> str:
+    """The CPU model and the vector instruction set torch's kernels dispatch to (``AVX2``,
+    ``AVX512``, ...): the same library versions on another instruction set may round a learner's
+    floating-point sums differently, so run.json records it beside the versions."""
+    import torch
+
+    model = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
+            model = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")), model)
+    except OSError:
+        pass
+    return f"{model or 'unknown CPU'} (torch CPU capability {torch.backends.cpu.get_cpu_capability()})"
+
+
 def library_versions() -> dict[str, Any]:
     """The versions of :func:`versions` that decide a cell's numbers (resume compares them): all
-    but the platform and the git commit."""
-    return {k: v for k, v in versions().items() if k not in ("platform", "git_commit")}
+    but the platform, the CPU and the git commit."""
+    return {k: v for k, v in versions().items() if k not in ("platform", "cpu", "git_commit")}
