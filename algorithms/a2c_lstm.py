@@ -32,6 +32,7 @@ from offbench.algorithms.common import env_minibatches, recurrent_env, train_env
 from offbench.algorithms.config import PolicyGradientConfig, setting
 from offbench.algorithms.loop import Figures, OnPolicyLoop
 from offbench.algorithms.models import RecurrentActorCritic
+from offbench.algorithms.spaces import SearchSpace, log_uniform, one_of
 from offbench.contract import AlgoEntry, BuildContext
 
 __all__ = ["A2CLSTMConfig", "A2C_LSTM", "train_a2c"]
@@ -42,6 +43,13 @@ class A2CLSTMConfig(PolicyGradientConfig):
     """The settings of a2c-lstm; their values are in ``configs/a2c-lstm.toml``."""
 
     learner: ClassVar[str] = "a2c-lstm"
+    search_space: ClassVar[SearchSpace] = SearchSpace(
+        actor_lr=log_uniform(1e-4, 3e-3),
+        critic_lr=log_uniform(1e-4, 3e-3),
+        entropy_coeff=log_uniform(1e-3, 1e-1),
+        rollout=one_of(16, 32, 64),
+        minibatches=one_of(2, 4, 8),
+    )
 
     preset: str = setting("named set of values ('paper': the paper's settings; 'tuned': the defaults)")
     actor_lr: float = setting("actor learning rate", low=0.0, low_open=True)

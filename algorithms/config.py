@@ -12,6 +12,9 @@ The values live in ``algorithms/configs/<id>.toml``, which holds nothing else:
 * ``[preset.<name>]``: named sets of values, selected by the field ``preset`` where a learner has one;
 * ``[quick]``: ``frames``, the learner's quick budget (``--quick`` and the default benchmark).
 
+A config class may also declare the settings ``offbench tune`` searches
+(:attr:`LearnerConfig.search_space`, a :class:`~offbench.algorithms.spaces.SearchSpace`).
+
 The file is checked against the class when the learner registers: a key the class lacks, a field
 without a default, or a value of the wrong kind or out of range is refused with one line naming
 the learner, the table and the key. Training reads the resolved config through the class
@@ -113,6 +116,11 @@ class LearnerConfig:
     learner: ClassVar[str] = ""
     #: The package whose ``configs/`` folder holds the learner's config file.
     config_package: ClassVar[str] = "offbench.algorithms"
+    #: The settings ``offbench tune`` searches and their ranges: an
+    #: :class:`offbench.algorithms.spaces.SearchSpace`, or None when the learner declares none.
+    #: (Typed Any: the field types are read with ``typing.get_type_hints``, and the spaces module
+    #: imports this one.)
+    search_space: ClassVar[Any] = None
 
     frames: int = setting("training frames", low=1)
     time_limit: float | None = setting("training seconds at most (a safety cap)", low=0.0, low_open=True)

@@ -26,6 +26,7 @@ from offbench.algorithms.common import train_env, weights_loader
 from offbench.algorithms.config import LearnerConfig, setting
 from offbench.algorithms.loop import Figures, OffPolicyLoop
 from offbench.algorithms.models import N_ACTIONS, mlp, observation_size
+from offbench.algorithms.spaces import SearchSpace, log_uniform, one_of
 from offbench.contract import AlgoEntry, BuildContext
 
 __all__ = ["DQNConfig", "QPolicy", "DQN", "train_dqn"]
@@ -36,6 +37,12 @@ class DQNConfig(LearnerConfig):
     """The settings of dqn; their values are in ``configs/dqn.toml``."""
 
     learner: ClassVar[str] = "dqn"
+    search_space: ClassVar[SearchSpace] = SearchSpace(
+        lr=log_uniform(1e-4, 3e-3),
+        target_tau=log_uniform(5e-3, 2e-1),
+        eps_frames=one_of(100_000, 200_000, 400_000),
+        batch_size=one_of(256, 512, 1024),
+    )
 
     lr: float = setting("learning rate", low=0.0, low_open=True)
     hidden: tuple[int, ...] = setting("hidden layer widths", low=1)

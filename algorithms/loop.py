@@ -12,11 +12,17 @@ at the time limit. Around it the loop makes the collector, shuts it down whateve
 
 An update returns the figures to log for its batch (losses, gradient norm, exploration rate) as
 tensors or numbers; they are read when the row is logged, after the weights are synced.
+
+Code that runs a learner may also ask to be called after every batch (:func:`after_each_batch`):
+``offbench tune`` reads intermediate validation returns there, for its pruner. Without such a
+callback a loop runs exactly as before.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
 from typing import Any
 
@@ -30,10 +36,32 @@ from offbench.algorithms.common import TrainLog, save_weights, train_collector
 from offbench.algorithms.config import LearnerConfig
 from offbench.contract import BuildContext
 
-__all__ = ["Figures", "OnPolicyLoop", "OffPolicyLoop", "scale_rewards"]
+__all__ = ["Figures", "BatchCallback", "OnPolicyLoop", "OffPolicyLoop", "after_each_batch", "scale_rewards"]
 
 #: What an update returns: name -> value (a tensor or a number), one column each in ``train.csv``.
 Figures = Mapping[str, "torch.Tensor | float"]
+#: ``callback(frames, total_frames)``: called after a batch, with the frames collected so far and
+#: the training budget.
+BatchCallback = Callable[[int, int], None]
+
+_AFTER_BATCH: ContextVar[tuple[BatchCallback, ...]] = ContextVar("offbench_after_batch", default=())
+
+
+@contextmanager
+def after_each_batch(callback: BatchCallback) -> Iterator[None]:
+    """Call ``callback(frames, total_frames)`` after every batch of every loop run inside the block.
+
+    It runs once the batch's update is done, the weights are synced and the row is logged. It may
+    read the policy (play it on validation episodes, say) but must leave its weights and torch's
+    global random state as it found them (``torch.random.fork_rng``), so that training computes
+    what it computes without it. An exception it raises stops training: the collector is shut
+    down, ``train.csv`` written, no weights saved, and the exception goes on to the caller.
+    """
+    token = _AFTER_BATCH.set((*_AFTER_BATCH.get(), callback))
+    try:
+        yield
+    finally:
+        _AFTER_BATCH.reset(token)
 
 
 def scale_rewards(batch: TensorDictBase, scale: float) -> None:
@@ -77,12 +105,15 @@ class _TrainingLoop:
         config = self.config
         log = TrainLog(self.run_dir, config.total_frames, time_limit=config.time_limit,
                        return_window=config.num_envs, progress=self.ctx.progress)
+        callbacks = _AFTER_BATCH.get()
         try:
             for batch in self.collector:
                 frames = log.episodes(batch)
                 figures = learn(batch, frames)
                 self.collector.update_policy_weights_()
                 log.log(**figures)
+                for callback in callbacks:
+                    callback(frames, config.total_frames)
                 if log.out_of_time():
                     break
         finally:

@@ -25,6 +25,7 @@ from offbench.algorithms.common import env_minibatches, recurrent_env, train_env
 from offbench.algorithms.config import PolicyGradientConfig, setting
 from offbench.algorithms.loop import Figures, OnPolicyLoop
 from offbench.algorithms.models import MLPActorCritic, RecurrentActorCritic
+from offbench.algorithms.spaces import SearchSpace, log_uniform, one_of
 from offbench.contract import AlgoEntry, BuildContext
 
 __all__ = ["ClipPPOConfig", "PPOConfig", "PPOLSTMConfig", "PPO", "PPO_LSTM", "train_ppo"]
@@ -44,6 +45,13 @@ class PPOConfig(ClipPPOConfig):
     """The settings of ppo (MLP actor and critic); their values are in ``configs/ppo.toml``."""
 
     learner: ClassVar[str] = "ppo"
+    search_space: ClassVar[SearchSpace] = SearchSpace(
+        lr=log_uniform(1e-4, 3e-3),
+        entropy_coeff=log_uniform(1e-4, 5e-2),
+        rollout=one_of(16, 32, 64),
+        epochs=one_of(4, 8),
+        minibatches=one_of(4, 8),
+    )
 
     hidden: tuple[int, ...] = setting("hidden layer widths", low=1)
 
@@ -53,6 +61,13 @@ class PPOLSTMConfig(ClipPPOConfig):
     """The settings of ppo-lstm (LSTM actor and critic); their values are in ``configs/ppo-lstm.toml``."""
 
     learner: ClassVar[str] = "ppo-lstm"
+    search_space: ClassVar[SearchSpace] = SearchSpace(
+        lr=log_uniform(1e-4, 3e-3),
+        entropy_coeff=log_uniform(1e-4, 5e-2),
+        rollout=one_of(8, 16, 32),
+        epochs=one_of(1, 2, 4),
+        minibatches=one_of(4, 8, 16),
+    )
 
     lstm_hidden: int = setting("LSTM width", low=1)
     fc_hidden: int = setting("width of the layer after the LSTM", low=1)
