@@ -549,6 +549,8 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument("--out", help="report directory (default: RESULTS_DIR/report)")
     report.add_argument("--seed", type=int, default=0, help="seed of the bootstrap intervals (default: 0)")
     report.set_defaults(func=_cmd_report)
+    from offbench.tune_command import register_cli as register_tune_cli
+    register_tune_cli(sub)
     return parser
 
 
