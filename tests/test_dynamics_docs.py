@@ -388,7 +388,7 @@ def test_recorded_stream_episodes_recompute_from_the_traces_file_and_the_docs(tm
         assert row["budget"] == round(row["budget_frac"] * meta["horizon"])
 
         def replay(key: int, trace=trace, payload=payload, row=row) -> dict[str, float]:
-            plan = link.plan(torch.tensor([key]), torch.from_numpy(payload)[None])
+            plan = link.plan(torch.tensor([key]), torch.tensor(payload)[None])
             return _replay_stream(trace, meta, row["budget"], plan.arrival[0].tolist(), plan.free_at[0].tolist(),
                                   payload.tolist())
 
