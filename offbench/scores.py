@@ -1,15 +1,27 @@
-"""The one aggregation: episodes -> normalised scores -> per-run scores -> one row per policy.
+"""The one aggregation: episodes -> paired references -> per-run scores -> one row per policy.
 
-``score = (R - R_all_robot) / (R_oracle - R_all_robot)`` on the same episode: 0 = no better than
-the robot alone, 1 = the hindsight optimum. An episode is identified by its *block* (env id, env
-options, evaluation protocol) and its trace, budget fraction and trial; scores pair only within one
-block, and every table here keeps blocks apart, so nothing is pooled across env options or
-protocols. Episodes where the oracle does no better than all-robot (a zero denominator) carry no
-information about a policy and get a NaN score; the tables say how many were scored.
+Every episode is paired with all-robot's and the oracle's returns on the same episode. An episode
+is identified by its *block* (env id, env options, evaluation protocol) and its trace, budget
+fraction and trial; episodes pair only within one block, and every table here keeps blocks apart,
+so nothing is pooled across env options or protocols.
 
-A *run* (one env, policy, seed cell) scores the mean over its scored episodes; a policy's IQM and
-mean score are over its runs, with stratified bootstrap intervals (:mod:`offbench.stats`). The CLI
-summary, the report and the quality benchmark all read :func:`summary_table`.
+A *run* (one env, policy, seed cell) scores its **normalised mean return** over its paired
+episodes::
+
+    score = (mean R - mean R_all_robot) / (mean R_oracle - mean R_all_robot)
+
+the fraction of the oracle's gain over the robot alone that the policy captures: 0 = no better
+than the robot alone, 1 = the hindsight optimum. Every run of a block plays the same episodes, so
+the score is an increasing affine function of the mean return and, within a block, ranking by
+score is ranking by mean return. (The mean of per-episode ratios, offbench's score before, weighs
+an episode where the oracle gains little as much as one where it gains a lot, and could rank a
+policy below all-robot while its mean return was higher.) When the oracle's mean return is no more
+than :data:`offbench.paired.MIN_GAIN` above all-robot's, there is no gain to normalise by: the
+score is undefined (NaN), the run is left out of the aggregates and the tables say so.
+
+A policy's IQM and mean score are over its runs, with stratified bootstrap intervals
+(:mod:`offbench.stats`). The per-episode ratio survives as ``episode_score``, for performance
+profiles only. The CLI summary, the report and the quality benchmark all read :func:`summary_table`.
 """
 
 from __future__ import annotations
@@ -23,12 +35,14 @@ import pandas as pd
 
 from offbench import stats
 from offbench.contract import REFERENCE_IDS
-from offbench.stat_tables import aggregate_table, run_scores
+from offbench.paired import normalize
+from offbench.stat_tables import aggregate_table, normalized_run_scores
 
 __all__ = [
     "REFERENCE_ALGOS",
     "BLOCK_KEYS",
     "PAIR_KEYS",
+    "PAIRED_COLUMNS",
     "SUMMARY_COLUMNS",
     "TrainingBudget",
     "training_budget",
@@ -46,6 +60,9 @@ REFERENCE_ALGOS = REFERENCE_IDS
 BLOCK_KEYS = ["env_id", "env_config", "protocol"]
 #: Columns that identify one episode across policies.
 PAIR_KEYS = [*BLOCK_KEYS, "trace_id", "budget_frac", "trial"]
+#: Columns :func:`add_normalized_score` adds: the references' returns on the same episode and the
+#: per-episode normalised return (for performance profiles; the score is of mean returns).
+PAIRED_COLUMNS = ("robot_return", "oracle_return", "episode_score")
 #: Columns of :func:`summary_table`, in order.
 SUMMARY_COLUMNS = (
     "env_id", "env_config", "protocol", "algo",
@@ -56,8 +73,6 @@ SUMMARY_COLUMNS = (
     "learned", "train_budget", "train_frames", "train_seconds", "train_frames_per_s",
     "time_limit_hit", "time_limit_known",
 )
-
-_EPS = 1e-9
 
 
 # ------------------------------------------------------------------------- blocks
@@ -90,20 +105,25 @@ def _labels(frame: pd.DataFrame) -> list[str]:
 
 # -------------------------------------------------------------------------- scores
 def add_normalized_score(episodes: pd.DataFrame) -> pd.DataFrame:
-    """A copy of the episodes table with a ``score`` column, paired within each block.
+    """A copy of the episodes table with every episode paired with its references, within its block.
 
     Args:
         episodes: rows of episodes tables (``env_config``/``protocol`` may be missing: see
             :func:`with_block_columns`).
 
     Returns:
-        The rows with ``env_config`` and ``protocol`` filled and the normalised ``score``.
+        The rows with ``env_config`` and ``protocol`` filled and :data:`PAIRED_COLUMNS`:
+        ``robot_return`` and ``oracle_return`` (all-robot's and the oracle's return on the same
+        episode) and ``episode_score``, the per-episode normalised return
+        ``(R - R_all_robot) / (R_oracle - R_all_robot)`` (NaN where the oracle gains nothing on
+        that episode). ``episode_score`` is not the score: a run's score is its normalised mean
+        return (:func:`run_table`); the per-episode value feeds performance profiles only.
 
     Raises:
         ValueError: if a block with other policies lacks all-robot or oracle episodes, or some
             episodes have no reference episode to pair with (naming the block).
     """
-    frame = with_block_columns(episodes).drop(columns=["score"], errors="ignore")
+    frame = with_block_columns(episodes).drop(columns=["score", *PAIRED_COLUMNS], errors="ignore")
     for key, block in frame.groupby(BLOCK_KEYS, sort=True):
         for algo in REFERENCE_ALGOS:
             if not (block["algo"] == algo).any():
@@ -111,22 +131,21 @@ def add_normalized_score(episodes: pd.DataFrame) -> pd.DataFrame:
                     f"no {algo} episodes for {block_label(*key)}: the normalised score needs both "
                     f"{' and '.join(REFERENCE_ALGOS)} on the same episodes (same env options and protocol)"
                 )
-    refs = []
-    for algo in REFERENCE_ALGOS:
+    joined = frame
+    for algo, column in zip(REFERENCE_ALGOS, PAIRED_COLUMNS[:2]):
         ref = frame[frame["algo"] == algo]
         # Both references are deterministic, so seeds agree; the mean just collapses them.
-        refs.append(ref.groupby(PAIR_KEYS, dropna=False)["return"].mean().rename(f"R_{algo}"))
-    joined = frame.join(refs[0], on=PAIR_KEYS).join(refs[1], on=PAIR_KEYS)
-    missing = joined["R_all-robot"].isna() | joined["R_oracle"].isna()
+        joined = joined.join(ref.groupby(PAIR_KEYS, dropna=False)["return"].mean().rename(column), on=PAIR_KEYS)
+    missing = joined["robot_return"].isna() | joined["oracle_return"].isna()
     if missing.any():
         blocks = sorted(set(_labels(joined[missing])))
         raise ValueError(
             f"all-robot or oracle episodes are missing for some episodes of {'; '.join(blocks)}: "
             "the references were evaluated on other traces, budgets or trials"
         )
-    denominator = joined["R_oracle"] - joined["R_all-robot"]
-    score = (joined["return"] - joined["R_all-robot"]) / denominator.where(denominator > _EPS)
-    frame["score"] = score.to_numpy()
+    for column in PAIRED_COLUMNS[:2]:
+        frame[column] = joined[column].to_numpy()
+    frame["episode_score"] = normalize(frame["return"], frame["robot_return"], frame["oracle_return"])
     return frame
 
 
@@ -213,16 +232,20 @@ def _training_columns(run_ids: list[str], runs: Mapping[str, Mapping[str, Any]] 
 
 # -------------------------------------------------------------------------- tables
 def run_table(scored: pd.DataFrame) -> pd.DataFrame:
-    """One row per run: its block, policy, seed and mean normalised score over scored episodes.
+    """One row per run: its block, policy, seed and score, the normalised mean return.
 
     Args:
-        scored: episodes with a ``score`` (from :func:`add_normalized_score`).
+        scored: episodes paired with their references (from :func:`add_normalized_score`).
 
     Returns:
         Columns ``run_id``, the block keys, ``algo``, ``seed``, ``block`` (the block's label),
-        ``score`` and ``episodes`` (scored episodes). Runs with no scored episode are left out.
+        ``score`` (``(mean R - mean R_all_robot) / (mean R_oracle - mean R_all_robot)`` over the
+        run's episodes), ``mean_return``, ``mean_robot_return``, ``mean_oracle_return`` and
+        ``episodes``. Runs whose score is undefined (the oracle's mean return no more than
+        :data:`offbench.paired.MIN_GAIN` above all-robot's on their episodes) are left out.
     """
-    runs = run_scores(scored, value="score", keep=(*BLOCK_KEYS, "algo", "seed"))
+    runs = normalized_run_scores(scored, keep=(*BLOCK_KEYS, "algo", "seed"))
+    runs = runs[np.isfinite(runs["score"].to_numpy(dtype=float))].reset_index(drop=True)
     runs.insert(len(BLOCK_KEYS) + 3, "block", _labels(runs) if len(runs) else [])
     return runs
 
@@ -260,10 +283,10 @@ def summary_table(
 
     Returns:
         :data:`SUMMARY_COLUMNS`: ``runs``, ``seeds`` (distinct seeds), ``seed_list``, ``episodes``,
-        ``scored`` (episodes with a defined score); mean and median return, mean loss and cost
-        terms; ``score`` (mean over runs of the per-run mean score) and ``iqm`` (interquartile mean
-        over runs), each with ``_low``/``_high`` bootstrap intervals over runs (NaN when no episode
-        is scored); mean cloud queries and accuracy per episode; ``masked_actions`` (mean per
+        ``scored`` (episodes of the runs whose score is defined); mean and median return, mean loss
+        and cost terms; ``score`` (mean over runs of each run's normalised mean return: ordered as
+        the mean returns within a block) and ``iqm`` (interquartile mean over runs), each with
+        ``_low``/``_high`` bootstrap intervals over runs (NaN when no run's score is defined); mean cloud queries and accuracy per episode; ``masked_actions`` (mean per
         episode; NaN when the tables do not record it), ``masked_episodes`` and ``masked`` (the flag:
         some action was masked); and for learned
         policies the training budget name(s), mean frames reached, seconds and frames/s,
@@ -275,6 +298,7 @@ def summary_table(
     """
     scored = add_normalized_score(episodes)
     per_run = run_table(scored)
+    scored_episodes = per_run.groupby([*BLOCK_KEYS, "algo"])["episodes"].sum()
     estimates = aggregate_table(
         per_run, by=[*BLOCK_KEYS, "algo"], stratum="block", value="score", metrics=("iqm", "mean"),
         reps=reps, confidence=confidence, seed=seed,
@@ -288,7 +312,7 @@ def summary_table(
             "seeds": frame["seed"].nunique(),
             "seed_list": _seed_list(frame["seed"]),
             "episodes": len(frame),
-            "scored": int(np.isfinite(frame["score"].to_numpy(dtype=float)).sum()),
+            "scored": int(scored_episodes.get(key, 0)),
             "mean_return": frame["return"].mean(),
             "median_return": frame["return"].median(),
             "loss_term": frame["loss_term"].mean() if "loss_term" in frame else np.nan,

@@ -1,9 +1,11 @@
 """The statistics of :mod:`offbench.stats` over tidy tables: one row per run or per episode.
 
 :mod:`offbench.stats` holds the statistics on arrays (the interquartile mean, the stratified
-bootstrap, probability of improvement, performance profiles); this module groups a pandas table
-into the arrays they take (runs by group and stratum) and puts the results back into tables, for
-:mod:`offbench.scores` and the report.
+bootstrap, probability of improvement over runs, performance profiles) and :mod:`offbench.paired`
+those of paired episodes (the normalised mean return, probability of improvement on paired
+episodes); this module groups a pandas table into the arrays they take (runs by group and stratum,
+episodes by their pairing keys) and puts the results back into tables, for :mod:`offbench.scores`
+and the report.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
+from offbench.paired import episode_improvement_interval, normalize
 from offbench.stats import (
     DEFAULT_REPS,
     SeedLike,
@@ -24,6 +27,8 @@ from offbench.stats import (
 
 __all__ = [
     "run_scores",
+    "normalized_run_scores",
+    "episode_improvement_matrix",
     "aggregate_table",
     "improvement_matrix",
     "performance_profile",
@@ -59,6 +64,44 @@ def run_scores(
     grouped = finite.groupby(keys, sort=True, dropna=False)[value]
     table = grouped.agg(["mean", "size"]).reset_index()
     return table.rename(columns={"mean": value, "size": "episodes"})
+
+
+def normalized_run_scores(
+    episodes: pd.DataFrame,
+    *,
+    value: str = "return",
+    low: str = "robot_return",
+    high: str = "oracle_return",
+    run: str = "run_id",
+    keep: Sequence[str] = ("env", "algo", "seed"),
+) -> pd.DataFrame:
+    """One row per run: its normalised mean return over its paired episodes.
+
+    ``score = (mean value - mean low) / (mean high - mean low)`` over the run's episodes
+    (:func:`offbench.paired.normalize`; NaN when the mean gain of ``high`` is at most
+    :data:`offbench.paired.MIN_GAIN`).
+
+    Args:
+        episodes: a tidy episodes table with each episode's paired ``low`` and ``high`` returns.
+        value: the return column.
+        low: the paired return of the lower reference (all-robot).
+        high: the paired return of the upper reference (the oracle).
+        run: the column naming the run.
+        keep: columns constant within a run to carry along (those present are kept).
+
+    Returns:
+        Columns ``run``, the ``keep`` columns present, ``score``, ``mean_<value>``, ``mean_<low>``,
+        ``mean_<high>`` (the three means) and ``episodes``.
+    """
+    missing = [c for c in (run, value, low, high) if c not in episodes]
+    if missing:
+        raise ValueError(f"normalized_run_scores needs column(s) {', '.join(map(repr, missing))}")
+    keys = [run, *[k for k in keep if k in episodes and k != run]]
+    grouped = episodes.groupby(keys, sort=True, dropna=False)
+    table = grouped[[value, low, high]].mean().rename(columns={c: f"mean_{c}" for c in (value, low, high)})
+    table.insert(0, "score", normalize(table[f"mean_{value}"], table[f"mean_{low}"], table[f"mean_{high}"]))
+    table["episodes"] = grouped.size()
+    return table.reset_index()
 
 
 def _strata_of(runs: pd.DataFrame, stratum: str, value: str) -> list[np.ndarray]:
@@ -159,6 +202,58 @@ def improvement_matrix(
     return pd.DataFrame(rows, columns=["x", "y", "point", "low", "high", "strata"])
 
 
+def episode_improvement_matrix(
+    episodes: pd.DataFrame,
+    *,
+    by: str = "algo",
+    pair: Sequence[str] = ("trace_id", "budget_frac", "trial"),
+    run: str = "run_id",
+    value: str = "return",
+    order: Sequence[str] | None = None,
+    reps: int = DEFAULT_REPS,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> pd.DataFrame:
+    """P(X > Y) on paired episodes, with intervals, for every ordered pair of groups (policies).
+
+    Episodes pair by the ``pair`` columns (so pass one block's episodes); every run of X meets
+    every run of Y on every episode both played (:func:`offbench.paired.episode_improvement`).
+    Each unordered pair is estimated once: ``P(Y > X) = 1 - P(X > Y)``, its interval mirrored.
+
+    Args:
+        episodes: one block's episodes.
+        by: the column of groups.
+        pair: the columns that identify one episode across groups.
+        run: the column naming runs (resampled, with the episodes).
+        value: the return column.
+        order: groups to compare, in this order (default: sorted).
+        reps: bootstrap resamples.
+        confidence: interval coverage.
+        seed: int seed; each pair's stream derives from ``(seed, x, y)``.
+
+    Returns:
+        Long form: ``x``, ``y``, ``point``, ``low``, ``high``, ``episodes`` (paired episodes), X != Y only.
+    """
+    groups = list(order) if order is not None else sorted(episodes[by].unique())
+    wide = {
+        g: episodes[episodes[by] == g].pivot_table(index=list(pair), columns=run, values=value, aggfunc="mean")
+        for g in groups
+    }
+    rows = []
+    for i, gx in enumerate(groups):
+        for gy in groups[i + 1:]:
+            both = wide[gx].join(wide[gy], how="inner", lsuffix="_x", rsuffix="_y").dropna()
+            if both.empty:
+                continue
+            split = wide[gx].shape[1]
+            est = episode_improvement_interval(both.iloc[:, :split].to_numpy(), both.iloc[:, split:].to_numpy(),
+                                               reps=reps, confidence=confidence, seed=derive_rng(seed, gx, gy))
+            rows.append({"x": gx, "y": gy, "point": est.point, "low": est.low, "high": est.high, "episodes": len(both)})
+            rows.append({"x": gy, "y": gx, "point": 1.0 - est.point, "low": 1.0 - est.high, "high": 1.0 - est.low,
+                         "episodes": len(both)})
+    return pd.DataFrame(rows, columns=["x", "y", "point", "low", "high", "episodes"])
+
+
 def performance_profile(
     strata: Sequence,
     taus: np.ndarray | Sequence[float],
@@ -186,9 +281,10 @@ def performance_profiles(
     confidence: float = 0.95,
     seed: int = 0,
 ) -> pd.DataFrame:
-    """Episode-score performance profiles per group from a tidy episodes table.
+    """Performance profiles of an episode value per group, from a tidy episodes table (offbench's
+    report draws them of per-episode normalised returns).
 
-    NaN values (unscored episodes) are left out.
+    NaN values (episodes where the value is undefined) are left out.
 
     Args:
         episodes: one row per episode.

@@ -1,7 +1,7 @@
 """Leaderboard statistics after rliable's recommendations, on ``scipy.stats.bootstrap``.
 
-The unit of analysis is the *run*: one (env, policy, seed) cell, scored by the mean normalised
-score over its evaluation episodes. Envs (in reports: blocks, an env with its options and
+The unit of analysis is the *run*: one (env, policy, seed) cell, scored by its normalised mean
+return over its evaluation episodes (:mod:`offbench.paired`). Envs (in reports: blocks, an env with its options and
 evaluation protocol) are the *strata* (rliable's tasks). Point estimates are
 interquartile means, means and medians over the runs of every stratum pooled together; intervals
 come from a stratified bootstrap: runs are resampled with replacement within each stratum,
@@ -14,8 +14,9 @@ This module adds only what scipy lacks: the interquartile mean, strata of a sing
 two observations per sample; a single run is the same in every resample, so it is held fixed),
 probability of improvement and performance profiles.
 
-Everything here works on arrays (numpy, scipy); :mod:`offbench.stat_tables` applies it to tidy
-pandas tables (per-run scores by policy and env, improvement matrices, profiles per policy).
+Everything here works on arrays (numpy, scipy); :mod:`offbench.paired` adds the statistics of
+paired episodes on the same bootstrap, and :mod:`offbench.stat_tables` applies both to tidy pandas
+tables (per-run scores by policy and env, improvement matrices, profiles per policy).
 
 rliable itself is not a dependency: it does not install next to pandas 3. Every random function
 takes a ``seed`` (an int, or a :class:`numpy.random.Generator` to draw from), so the same seed
@@ -45,6 +46,7 @@ __all__ = [
     "bootstrap_samples",
     "percentile_interval",
     "interval_estimate",
+    "resampled_interval",
     "aggregate_estimates",
     "probability_of_improvement",
     "probability_of_improvement_interval",
@@ -323,6 +325,33 @@ def interval_estimate(
     _, low, high = _bootstrap(
         groups, _concatenated(statistic), reps=reps, confidence=confidence, rng=derive_rng(seed, "bootstrap")
     )
+    return _interval(point, low, high)
+
+
+def resampled_interval(
+    samples: Sequence[np.ndarray],
+    statistic: Callable[..., np.ndarray],
+    point: float,
+    *,
+    reps: int = DEFAULT_REPS,
+    confidence: float = 0.95,
+    seed: SeedLike = 0,
+) -> Interval:
+    """``point`` with the percentile interval of a multi-sample statistic over stratified resamples.
+
+    Args:
+        samples: 1-D arrays, each resampled on its own (a stratum; one value is held fixed).
+        statistic: ``statistic(*resampled)`` reduces the last axis of each (leading axes broadcast).
+        point: the statistic on the data.
+        reps: bootstrap resamples.
+        confidence: interval coverage.
+        seed: int seed or Generator.
+
+    Returns:
+        The point with its interval.
+    """
+    samples = [np.asarray(s, dtype=float).reshape(-1) for s in samples]
+    _, low, high = _bootstrap(samples, statistic, reps=reps, confidence=confidence, rng=derive_rng(seed, "resampled"))
     return _interval(point, low, high)
 
 

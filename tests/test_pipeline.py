@@ -181,14 +181,15 @@ def test_the_local_pool_submits_cells_in_dispatch_order(tmp_path, monkeypatch):
 def test_normalized_score_pairs_episodes(tmp_path):
     run_grid([_cell("all-robot"), _cell("oracle"), _cell("all-cloud")], tmp_path)
     episodes = add_normalized_score(load_episodes(tmp_path)[0])
-    by_algo = episodes.groupby("algo")["score"]
+    by_algo = episodes.groupby("algo")["episode_score"]
     assert by_algo.min()["oracle"] == pytest.approx(1.0) and by_algo.max()["oracle"] == pytest.approx(1.0)
     assert by_algo.max()["all-robot"] == pytest.approx(0.0)
     one = episodes[(episodes.algo == "all-cloud")].iloc[0]
     ref = episodes.set_index(["algo", "trace_id", "budget_frac", "trial"])["return"]
     key = (one.trace_id, one.budget_frac, one.trial)
     expected = (one["return"] - ref[("all-robot", *key)]) / (ref[("oracle", *key)] - ref[("all-robot", *key)])
-    assert one["score"] == pytest.approx(expected)
+    assert one["episode_score"] == pytest.approx(expected)
+    assert (one["robot_return"], one["oracle_return"]) == (ref[("all-robot", *key)], ref[("oracle", *key)])
     table = summary_table(episodes)
     assert table.iloc[0].algo == "oracle"
     assert table.set_index("algo").loc["all-robot", "score"] == pytest.approx(0.0)

@@ -1,4 +1,5 @@
-"""The one aggregation: paired scores within a block, per-run means, the summary every leaderboard shows."""
+"""The one aggregation: episodes paired within a block, a run's score as its normalised mean return, the
+summary every leaderboard shows, and the order of scores as the order of mean returns."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import pandas as pd
 import pytest
 
 from offbench import scores
+from offbench.paired import MIN_GAIN
 from offbench.stats import interquartile_mean
 
 REPS = 300
@@ -45,10 +47,12 @@ def test_scores_pair_only_within_one_protocol():
         _episodes("y", [-100.0] * 4, protocol="B"),
     ], ignore_index=True)
     scored = scores.add_normalized_score(frame)
-    by = scored.groupby(["protocol", "algo"])["score"].agg(["min", "max"])
-    assert by.loc[("A", "x")].tolist() == [0.5, 0.5]
-    assert by.loc[("B", "x")].tolist() == [0.5, 0.5]
-    assert by.loc[("B", "y")].tolist() == [1.0, 1.0]
+    x = scored[scored.algo == "x"].set_index("protocol")
+    assert x.loc["A", "robot_return"].tolist() == [-100.0] * 4 and x.loc["B", "robot_return"].tolist() == [-200.0] * 4
+    assert x.loc["A", "oracle_return"].tolist() == [0.0] * 4 and x.loc["B", "oracle_return"].tolist() == [-100.0] * 4
+    assert x.loc["A", "episode_score"].tolist() == [0.5] * 4 and x.loc["B", "episode_score"].tolist() == [0.5] * 4
+    runs = scores.run_table(scored).set_index(["protocol", "algo"])["score"]
+    assert (runs[("A", "x")], runs[("B", "x")], runs[("B", "y")]) == (0.5, 0.5, 1.0)
     assert list(scores.PAIR_KEYS[:3]) == ["env_id", "env_config", "protocol"]
 
 
@@ -56,7 +60,7 @@ def test_tables_without_protocol_count_as_one_protocol():
     frame = pd.concat([*_block(), _episodes("x", [-25.0] * 4)], ignore_index=True).drop(columns=["protocol", "env_config"])
     scored = scores.add_normalized_score(frame)
     assert set(scored["protocol"]) == {""} and set(scored["env_config"]) == {""}
-    assert scored.loc[scored.algo == "x", "score"].tolist() == [0.75] * 4
+    assert scored.loc[scored.algo == "x", "episode_score"].tolist() == [0.75] * 4
     table = scores.summary_table(frame, reps=REPS)
     assert set(table["protocol"]) == {""}
 
@@ -72,12 +76,130 @@ def test_a_block_without_references_is_named():
         scores.add_normalized_score(other)
 
 
-def test_zero_denominator_gives_no_score():
+def _varying_block(robot, oracle, **kw) -> list[pd.DataFrame]:
+    """References whose returns differ from episode to episode."""
+    return [_episodes("all-robot", robot, **kw), _episodes("oracle", oracle, **kw)]
+
+
+# ------------------------------------------------------- the score: normalised mean return
+def test_a_run_scores_its_normalised_mean_return():
+    robot, oracle = [-10.0, -100.0, -40.0, -60.0], [-9.0, 0.0, -20.0, -30.0]
+    x = [-20.0, -50.0, -30.0, -45.0]
+    frame = pd.concat([*_varying_block(robot, oracle), _episodes("x", x)], ignore_index=True)
+    runs = scores.run_table(scores.add_normalized_score(frame)).set_index("algo")
+    expected = (np.mean(x) - np.mean(robot)) / (np.mean(oracle) - np.mean(robot))
+    assert runs.loc["x", "score"] == pytest.approx(expected)
+    assert (runs.loc["x", "mean_return"], runs.loc["x", "mean_robot_return"], runs.loc["x", "mean_oracle_return"]) == \
+        pytest.approx((np.mean(x), np.mean(robot), np.mean(oracle)))
+    # The references score exactly 0 and 1, not approximately.
+    assert (runs.loc["all-robot", "score"], runs.loc["oracle", "score"]) == (0.0, 1.0)
+    row = scores.summary_table(frame, reps=REPS).set_index("algo").loc["x"]
+    assert row["score"] == pytest.approx(expected) and row["iqm"] == pytest.approx(expected)
+
+
+def test_a_policy_better_than_the_robot_on_average_scores_above_zero():
+    # The Lidar-v0 case (all-cloud, seed 0): x loses badly on episodes where the oracle gains little
+    # and wins on those where it gains a lot. The mean of per-episode ratios is negative and would
+    # rank x below all-robot; the normalised mean return is positive, as x's mean return is higher.
+    robot = [-10.0, -10.0, -10.0, -300.0]
+    oracle = [-9.0, -9.0, -9.0, -100.0]
+    x = [-12.0, -12.0, -12.0, -150.0]
+    frame = pd.concat([*_varying_block(robot, oracle), _episodes("x", x)], ignore_index=True)
+    scored = scores.add_normalized_score(frame)
+    assert scored.loc[scored.algo == "x", "episode_score"].mean() < 0  # (-2 -2 -2 + 0.75) / 4
+    assert np.mean(x) > np.mean(robot)
+    table = scores.summary_table(frame, reps=REPS).set_index("algo")
+    expected = (np.mean(x) - np.mean(robot)) / (np.mean(oracle) - np.mean(robot))  # 144 / 203
+    assert table.loc["x", "score"] == pytest.approx(expected) and table.loc["x", "score"] > 0
+    assert list(table.index) == ["oracle", "x", "all-robot"]
+
+
+def test_the_oracle_gaining_nothing_leaves_the_score_undefined():
+    # The oracle's mean return equals all-robot's: no gain to normalise by, for every run of the block.
     frame = pd.concat([*_block(robot=-10.0, oracle=-10.0), _episodes("x", [-5.0] * 4)], ignore_index=True)
+    assert scores.run_table(scores.add_normalized_score(frame)).empty
     table = scores.summary_table(frame, reps=REPS).set_index("algo")
     assert table.loc["x", "scored"] == 0 and table.loc["x", "episodes"] == 4
-    assert np.isnan(table.loc["x", "iqm"]) and np.isnan(table.loc["x", "score"])
+    assert np.isnan(table.loc["x", "iqm"]) and np.isnan(table.loc["x", "score"]) and np.isnan(table.loc["x", "score_low"])
     assert table.loc["x", "mean_return"] == -5.0
+    # A gain within MIN_GAIN counts as none.
+    tiny = pd.concat([*_block(robot=-10.0, oracle=-10.0 + MIN_GAIN / 2), _episodes("x", [-5.0] * 4)], ignore_index=True)
+    assert np.isnan(scores.summary_table(tiny, reps=REPS).set_index("algo").loc["x", "score"])
+
+
+def test_episodes_where_the_oracle_gains_nothing_still_count_in_the_score():
+    # The oracle gains nothing on two episodes: their per-episode ratio is undefined, but the run's
+    # mean return is over every episode, so they count (x lost 10 on one of them).
+    robot, oracle, x = [-10.0, -10.0, -100.0, -100.0], [-10.0, -10.0, 0.0, 0.0], [-20.0, -10.0, -50.0, -50.0]
+    frame = pd.concat([*_varying_block(robot, oracle), _episodes("x", x)], ignore_index=True)
+    scored = scores.add_normalized_score(frame)
+    assert scored.loc[scored.algo == "x", "episode_score"].isna().tolist() == [True, True, False, False]
+    row = scores.summary_table(frame, reps=REPS).set_index("algo").loc["x"]
+    assert row["score"] == pytest.approx((-32.5 + 55.0) / (-5.0 + 55.0))
+    assert row["scored"] == 4
+
+
+def _ranks_agree(table: pd.DataFrame) -> None:
+    """Within every block, score and mean return order the policies alike (ties alike too)."""
+    for _, block in table.groupby(scores.BLOCK_KEYS):
+        block = block[np.isfinite(block["score"])]
+        score, ret = block["score"].to_numpy(), block["mean_return"].to_numpy()
+        for i in range(len(block)):
+            for j in range(len(block)):
+                if abs(ret[i] - ret[j]) <= 1e-9:
+                    assert score[i] == pytest.approx(score[j], abs=1e-12)
+                else:
+                    assert (score[i] > score[j]) == (ret[i] > ret[j]), (block["algo"].iloc[i], block["algo"].iloc[j])
+
+
+def test_ranking_by_score_is_ranking_by_mean_return():
+    rng = np.random.default_rng(3)
+    robot = rng.uniform(-300.0, -10.0, size=8)
+    oracle = robot + rng.exponential(30.0, size=8) * (rng.random(8) < 0.7)  # no gain on some episodes
+    kw = {"protocol": "Q"}
+    frame = [*_varying_block(robot, oracle, **kw)]
+    for algo in ("a", "b", "c", "d", "e"):
+        for seed in range(3):
+            frame.append(_episodes(algo, robot + rng.normal(0.0, 40.0, size=8), seed=seed, **kw))
+    frame = pd.concat(frame, ignore_index=True)
+    table = scores.summary_table(frame, reps=REPS)
+    _ranks_agree(table)
+    # The IQM over runs is the IQM of the runs' mean returns, normalised by the same references.
+    runs = scores.run_table(scores.add_normalized_score(frame))
+    gain = oracle.mean() - robot.mean()
+    for algo, mine in runs.groupby("algo"):
+        iqm = table.set_index("algo").loc[algo, "iqm"]
+        assert iqm == pytest.approx((interquartile_mean(mine["mean_return"]) - robot.mean()) / gain)
+
+
+@pytest.fixture(scope="module")
+def baseline_grid(tmp_path_factory):
+    """Every registered policy that does not learn, on every env of the default grid, tiny protocol."""
+    from offbench.evaluation import EvalProtocol
+    from offbench.grid import DEFAULT_ENVS
+    from offbench.pipeline import Cell, run_grid
+    from offbench.registry import algo_registry
+    from offbench.results import load_results
+
+    protocol = EvalProtocol(num_traces=4, budget_fracs=(0.2, 1.0), trials=2)
+    algos = [e.id for e in algo_registry.entries() if not e.learns]
+    seeds = {"random": (0, 1)}
+    root = tmp_path_factory.mktemp("baselines")
+    cells = [Cell(env, a, seed=s, protocol=protocol) for env in DEFAULT_ENVS for a in algos for s in seeds.get(a, (0,))]
+    outcomes = run_grid(cells, root)
+    assert all(o.status == "ok" for o in outcomes), [o.error for o in outcomes]
+    return load_results(root)
+
+
+@pytest.mark.slow
+def test_ranking_by_score_is_ranking_by_mean_return_on_the_default_grid(baseline_grid):
+    table = scores.summary_table(baseline_grid.episodes, baseline_grid.runs, reps=REPS)
+    assert set(table["env_id"]) == {"Faces-v0", "Faces-Staged-v0"}
+    assert table.groupby("env_id")["algo"].nunique().min() >= 10
+    _ranks_agree(table)
+    for _, block in table.groupby(scores.BLOCK_KEYS):
+        refs = block.set_index("algo")
+        assert (refs.loc["all-robot", "score"], refs.loc["oracle", "score"]) == (0.0, 1.0)
 
 
 # ------------------------------------------------------------------------ summary
@@ -89,7 +211,7 @@ def test_summary_numbers_by_hand():
     assert list(table.columns) == list(scores.SUMMARY_COLUMNS)
     assert list(table["algo"]) == ["oracle", "x", "all-robot"]  # best IQM first
     row = table.set_index("algo").loc["x"]
-    per_run = np.array([(np.array(r) + 100.0).mean() / 100.0 for r in seeds.values()])  # 0.5, 0.8, 0.5
+    per_run = np.array([(np.mean(r) + 100.0) / 100.0 for r in seeds.values()])  # 0.5, 0.8, 0.5
     assert (row["runs"], row["seeds"], row["seed_list"], row["episodes"], row["scored"]) == (3, 3, "0,1,2", 12, 12)
     assert row["score"] == pytest.approx(per_run.mean())
     assert row["iqm"] == pytest.approx(interquartile_mean(per_run))

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 import scipy.stats
 
-from offbench import stat_tables, stats
+from offbench import paired, stat_tables, stats
 
 
 # ------------------------------------------------------------------ interquartile mean
@@ -194,6 +194,94 @@ def test_run_scores_ignores_unscored_episodes():
     assert list(runs.index) == ["r1", "r2"]  # r3 has no scored episode
     assert runs.loc["r1", "score"] == pytest.approx(0.3) and runs.loc["r1", "episodes"] == 2
     assert runs.loc["r2", "score"] == pytest.approx(0.5)
+
+
+# ------------------------------------------------------------ normalised mean return
+def test_normalized_mean_by_hand_and_its_undefined_case():
+    # Means: value -35, low -55, high -4.5: (20) / (50.5); the mean of per-episode ratios is -4.75.
+    assert paired.normalized_mean([-20.0, -50.0], [-10.0, -100.0], [-9.0, 0.0]) == pytest.approx(20 / 50.5)
+    np.testing.assert_array_equal(paired.normalize([1.0, 2.0, 3.0], [0.0, 0.0, 1.0], [2.0, 0.0, 1.0 + paired.MIN_GAIN / 2]),
+                                  [0.5, np.nan, np.nan])
+    assert np.isnan(paired.normalized_mean([1.0], [2.0], [2.0]))
+    with pytest.raises(ValueError, match="paired"):
+        paired.normalized_mean([1.0, 2.0], [0.0], [3.0, 3.0])
+    with pytest.raises(ValueError, match="finite"):
+        paired.normalized_mean([np.nan], [0.0], [1.0])
+
+
+def test_normalized_mean_interval_resamples_an_episode_s_values_together():
+    rng = np.random.default_rng(0)
+    low = rng.uniform(-100.0, -50.0, size=20)
+    high = low + rng.uniform(1.0, 50.0, size=20)
+    # Every episode gets exactly half of the oracle's gain: every joint resample gives 1/2; values
+    # resampled apart from their references would not.
+    half = paired.normalized_mean_interval([(low + 0.5 * (high - low), low, high)], reps=300, seed=0)
+    assert (half.point, half.low, half.high) == pytest.approx((0.5, 0.5, 0.5))
+    value = low + rng.uniform(-0.5, 1.0, size=20) * (high - low)
+    runs = [(value[:12], low[:12], high[:12]), (value[12:], low[12:], high[12:])]
+    est = paired.normalized_mean_interval(runs, reps=500, seed=0)
+    assert est.point == pytest.approx(paired.normalized_mean(value, low, high))
+    assert est.low < est.point < est.high
+    assert est == paired.normalized_mean_interval(runs, reps=500, seed=0)
+    undefined = paired.normalized_mean_interval([([1.0, 2.0], [0.0, 0.0], [0.0, 0.0])], reps=50, seed=0)
+    assert np.isnan([undefined.point, undefined.low, undefined.high]).all()
+
+
+def test_normalized_run_scores_by_hand():
+    episodes = pd.DataFrame({
+        "run_id": ["r1"] * 2 + ["r2"] * 2 + ["r3"] * 2, "env": "A", "algo": ["x", "x", "y", "y", "z", "z"],
+        "seed": 0, "return": [-20.0, -50.0, -10.0, -100.0, -5.0, -5.0],
+        "robot_return": [-10.0, -100.0, -10.0, -100.0, -10.0, -10.0],
+        "oracle_return": [-9.0, 0.0, -9.0, 0.0, -10.0, -10.0],
+    })
+    runs = stat_tables.normalized_run_scores(episodes).set_index("run_id")
+    assert runs.loc["r1", "score"] == pytest.approx(20 / 50.5) and runs.loc["r2", "score"] == 0.0
+    assert np.isnan(runs.loc["r3", "score"])  # the oracle gains nothing there
+    assert runs.loc["r1", "mean_return"] == -35.0 and runs.loc["r1", "episodes"] == 2
+    with pytest.raises(ValueError, match="oracle_return"):
+        stat_tables.normalized_run_scores(episodes.drop(columns=["oracle_return"]))
+
+
+# ------------------------------------------------- probability of improvement, paired episodes
+def test_episode_improvement_by_hand():
+    # Three episodes; X's one run beats Y on the first, ties the second, loses the third.
+    assert paired.episode_improvement([3.0, 2.0, 0.0], [1.0, 2.0, 5.0]) == pytest.approx(0.5)
+    # Two runs of X against one of Y, per episode: (1 + 1) / 2, (1 + 0) / 2 -> 3/4.
+    x = np.array([[2.0, 3.0], [2.0, 0.0]])
+    assert paired.episode_improvement(x, [1.0, 1.0]) == pytest.approx(0.75)
+    assert paired.episode_improvement(x, [1.0, 1.0]) + paired.episode_improvement([1.0, 1.0], x) == pytest.approx(1.0)
+    # Pairing matters: X is better on every episode, though Y's best episode beats X's worst.
+    assert paired.episode_improvement([1.0, 10.0], [0.0, 9.0]) == 1.0
+    with pytest.raises(ValueError, match="same episodes"):
+        paired.episode_improvement([1.0, 2.0], [1.0])
+
+
+def test_episode_improvement_intervals_resample_episodes_and_runs():
+    dominating = paired.episode_improvement_interval([1.0, 10.0, 3.0], [0.0, 9.0, 2.0], reps=200, seed=0)
+    assert (dominating.point, dominating.low, dominating.high) == (1.0, 1.0, 1.0)
+    # One run of X always wins, the other always loses: the episodes say nothing, the runs all.
+    x = np.array([[1.0, -1.0]] * 30)
+    split = paired.episode_improvement_interval(x, np.zeros(30), reps=500, seed=0)
+    assert split.point == 0.5 and split.low == 0.0 and split.high == 1.0
+    rng = np.random.default_rng(1)
+    mixed = paired.episode_improvement_interval(rng.normal(size=(40, 3)), rng.normal(size=(40, 1)), reps=500, seed=0)
+    assert mixed.low < mixed.point < mixed.high
+
+
+def test_episode_improvement_matrix_pairs_by_episode_keys():
+    # Rows in different orders per policy: pairing is by (trace_id, budget_frac, trial), not position.
+    keys = pd.DataFrame({"trace_id": [0, 1, 2, 3], "budget_frac": 0.5, "trial": 0})
+    a = keys.assign(algo="a", run_id="a0", **{"return": [5.0, 1.0, 1.0, 1.0]})
+    b = keys.assign(algo="b", run_id="b0", **{"return": [0.0, 2.0, 2.0, 0.0]}).iloc[::-1]
+    c = keys.iloc[:2].assign(algo="c", run_id="c0", **{"return": [9.0, 9.0]})  # two episodes only
+    matrix = stat_tables.episode_improvement_matrix(pd.concat([a, b, c]), order=["a", "b", "c"], reps=200, seed=0)
+    value = {(r.x, r.y): (r.point, r.low, r.high, r.episodes) for r in matrix.itertuples()}
+    assert len(matrix) == 6
+    assert value[("a", "b")][0] == 0.5 and value[("a", "b")][3] == 4  # wins on traces 0 and 3
+    assert value[("b", "a")][0] == 0.5
+    assert value[("c", "a")][:3] == (1.0, 1.0, 1.0) and value[("c", "a")][3] == 2
+    # Each unordered pair is estimated once, its interval mirrored.
+    assert value[("b", "a")][1] == pytest.approx(1.0 - value[("a", "b")][2])
 
 
 # ---------------------------------------------------------------- performance profiles
