@@ -154,7 +154,7 @@ def _print_summary(console, result, requested: set[str]) -> None:
         return
     for (env_id, env_config, protocol), rows in table.groupby(["env_id", "env_config", "protocol"], sort=False):
         title = block_label(env_id, env_config, protocol)
-        view = Table(title=f"{title}  (score: 0 = all-robot, 1 = hindsight oracle, paired per episode)")
+        view = Table(title=f"{title}  (score: normalised mean return, 0 = all-robot, 1 = hindsight oracle)")
         learned = bool(rows["learned"].any())
         names = ["policy", "seeds", "episodes", "mean return", "score", "IQM [95% CI]", "cloud queries/ep", "accuracy"]
         if learned:

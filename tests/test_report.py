@@ -285,7 +285,9 @@ def test_leaderboard_numbers_are_the_shared_aggregation(results, report):
             assert float(row["mean loss term"]) == pytest.approx(frame["loss_term"].mean(), abs=0.006)
             assert float(row["mean cost term"]) == pytest.approx(frame["cost_term"].mean(), abs=0.006)
             assert float(row["accuracy"]) == pytest.approx(frame["accuracy"].mean(), abs=0.0006)
-            per_run = frame.groupby("run_id")["score"].mean().to_numpy()
+            # A run's score: its normalised mean return against the references' on the same episodes.
+            means = frame.groupby("run_id")[["return", "robot_return", "oracle_return"]].mean()
+            per_run = ((means["return"] - means["robot_return"]) / (means["oracle_return"] - means["robot_return"])).to_numpy()
             point, low, high = _ci(row["IQM score [95% CI]"])
             assert point == pytest.approx(interquartile_mean(per_run), abs=0.0006)
             assert point == pytest.approx(mine["iqm"], abs=0.0006) and low <= point <= high
@@ -294,17 +296,53 @@ def test_leaderboard_numbers_are_the_shared_aggregation(results, report):
         assert rows["oracle"]["IQM score [95% CI]"] == "1.000 [1.000, 1.000]"
 
 
-def test_probability_of_improvement_matrix(report):
+def test_ranking_by_score_is_ranking_by_mean_return(results, report):
+    tables = _sections((report / "leaderboard.md").read_text())
+    loaded = load_results(results)
+    shared = summary_table(loaded.episodes, loaded.runs, reps=REPS)
+    for env in ENVS:
+        block = shared[shared["env_id"] == env]
+        by_return = list(block.sort_values("mean_return", ascending=False, kind="stable")["algo"])
+        by_score = list(block.sort_values("score", ascending=False, kind="stable")["algo"])
+        assert by_score == by_return
+        # The page prints the same scores, in the same order of mean scores.
+        rows = _by_policy(tables[env])
+        printed = sorted(rows, key=lambda a: -float(rows[a]["mean score [95% CI]"].split()[0]))
+        assert printed == by_return
+
+
+def test_probability_of_improvement_matrix(results, report):
     tables = _sections((report / "leaderboard.md").read_text())
     matrix = {row["P(row > column)"]: row for row in tables["Faces-v0: probability of improvement"]}
     assert set(matrix) == set(SEEDS)
-    assert matrix["oracle"]["all-robot"] == "1.00 [1.00, 1.00]"
-    assert matrix["all-robot"]["oracle"] == "0.00 [0.00, 0.00]"
+    # On paired episode returns: the share of (episode, run of the row, run of the column) the row wins.
+    episodes = load_episodes(results)[0]
+    episodes = episodes[episodes["env_id"] == "Faces-v0"]
+    key = ["trace_id", "budget_frac", "trial"]
+    robot = episodes[episodes["algo"] == "all-robot"].set_index(key)["return"]
+    for algo in ("oracle", "all-cloud", "random"):
+        mine = episodes[episodes["algo"] == algo].join(robot.rename("robot"), on=key)
+        wins = ((mine["return"] > mine["robot"]) + 0.5 * (mine["return"] == mine["robot"])).mean()
+        assert float(matrix[algo]["all-robot"].split()[0]) == pytest.approx(wins, abs=0.005)
     assert matrix["random"]["random"] == "—"
     for x in matrix:
         for y in matrix:
             if x != y:
                 assert float(matrix[x][y].split()[0]) + float(matrix[y][x].split()[0]) == pytest.approx(1.0)
+
+
+def test_the_page_says_what_the_score_is_and_labels_per_episode_values(report):
+    markdown = (report / "leaderboard.md").read_text()
+    intro = markdown.split("\n## ")[0]
+    assert "(mean R − mean R_all-robot) / (mean R_oracle − mean R_all-robot)" in intro
+    assert "ranking by score is ranking by mean return" in intro
+    assert "weigh an episode where the oracle gains little as much as one where it gains a lot" in intro
+    # The profile is the one figure of per-episode values, and says so; score by budget is of means.
+    assert "per-episode normalised return (R − R_all-robot) / (R_oracle − R_all-robot)" in markdown
+    assert "not the score" in markdown
+    assert "the normalised mean return (mean R − mean R_all-robot) / (mean R_oracle − mean R_all-robot) over the " \
+           "fraction's episodes" in markdown
+    assert "P(X > Y) on paired episode returns" in _section(markdown, "Provenance")
 
 
 def test_failed_and_ignored_runs_are_listed(report):
@@ -614,7 +652,8 @@ def test_exit_status_from_the_console(tmp_path):
 
 
 def test_numbers_are_finite_for_a_policy_without_scored_episodes(results, tmp_path):
-    # The oracle equal to all-robot on every episode leaves no episode scored: the report still renders.
+    # The oracle equal to all-robot on every episode leaves no gain to normalise by: no run has a
+    # score, and the report still renders.
     copy = _copy(results, tmp_path, keep=lambda name: name.startswith("Faces-v0"))
     oracle = next(copy.glob("Faces-v0__oracle*")) / "episodes.parquet"
     robot = pd.read_parquet(next(copy.glob("Faces-v0__all-robot*")) / "episodes.parquet")
@@ -623,7 +662,7 @@ def test_numbers_are_finite_for_a_policy_without_scored_episodes(results, tmp_pa
     frame.to_parquet(oracle, index=False)
     out = write_report(copy, reps=50)
     markdown = (out / "leaderboard.md").read_text()
-    assert "Episodes without a score" in markdown and "random 32" in markdown
+    assert "Runs without a score" in markdown and "random 32" in markdown
     rows = _by_policy(_sections(markdown)["Faces-v0"])
     assert rows["random"]["IQM score [95% CI]"] == "n/a"
     assert np.isfinite(float(rows["random"]["mean return"]))

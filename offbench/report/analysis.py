@@ -1,9 +1,9 @@
 """Analysis for reports: the shared aggregation of :mod:`offbench.scores`, split into blocks.
 
 A block is one (env, env options, evaluation protocol): episodes pair, and policies compare, only
-within one. Every number the report prints about policies comes from
+within one. Every score the report prints about policies comes from
 :func:`offbench.scores.summary_table`; this module adds what only a report shows: probability of
-improvement per block, the overall table stratified over blocks, learning curves, the link
+improvement on paired episode returns per block, the overall table stratified over blocks, learning curves, the link
 section, and the score against link capacity across the link settings of one env.
 """
 
@@ -25,6 +25,7 @@ from offbench.report.loading import ReportError
 from offbench.results import Results
 from offbench.scores import (
     BLOCK_KEYS,
+    PAIR_KEYS,
     REFERENCE_ALGOS,
     add_normalized_score,
     block_label,
@@ -58,11 +59,12 @@ class BlockResult:
         protocol: the protocol string ("" when the tables do not record it).
         label: the block's title.
         slug: file-name prefix of the block's figures.
-        episodes: the block's scored episodes.
-        runs: per-run scores.
+        episodes: the block's episodes, paired with their references (``robot_return``,
+            ``oracle_return``, ``episode_score``: :func:`offbench.scores.add_normalized_score`).
+        runs: per-run scores (normalised mean returns).
         table: the block's rows of the summary table, best IQM first.
         order: policies in table order.
-        poi: probability of improvement for every ordered pair of policies.
+        poi: probability of improvement on paired episode returns for every ordered pair of policies.
         run_records: the run.json of each run of the block.
         curves: ``algo ->`` aggregated learning curve.
         curve_seeds: ``algo ->`` number of seed curves.
@@ -197,8 +199,8 @@ def _block(results: Results, key: tuple[str, str, str], scored: pd.DataFrame, ru
     table = summary[(summary["env_id"] == env_id) & (summary["env_config"] == env_config)
                     & (summary["protocol"] == protocol)].reset_index(drop=True)
     order = list(table["algo"])
-    poi = stat_tables.improvement_matrix(
-        block_runs, by="algo", stratum="block", value="score", order=[a for a in order if a in set(block_runs["algo"])],
+    poi = stat_tables.episode_improvement_matrix(
+        episodes, by="algo", pair=PAIR_KEYS[len(BLOCK_KEYS):], run="run_id", value="return", order=order,
         reps=reps, confidence=CONFIDENCE, seed=int_seed(seed, "poi", label),
     )
     run_ids = sorted(episodes["run_id"].astype(str).unique())
@@ -269,7 +271,7 @@ def analyse(results: Results, *, seed: int, reps: int) -> Analysis:
 
 
 def _scored(results: Results) -> pd.DataFrame:
-    """The scored episodes with a ``block`` label, after checking every block has its references."""
+    """The paired episodes with a ``block`` label, after checking every block has its references."""
     episodes = with_block_columns(results.episodes)
     _check_references(results, episodes)
     try:

@@ -140,14 +140,19 @@ def _link_blocks(block: BlockResult) -> list[Block]:
 def _intro() -> list[Block]:
     return [
         ("h1", "offbench leaderboard"),
-        ("p", "Normalised score per episode: (R − R_all-robot) / (R_oracle − R_all-robot), paired on the same "
-              "episode; 0 = no better than the robot alone, 1 = the hindsight oracle. Scores are averaged per run "
-              "(env, policy, seed); IQM is the interquartile mean over runs, with 95% stratified bootstrap "
-              "intervals in brackets. Terms and returns are in reward units per episode (the loss and cost terms "
-              "are the negative parts of the return). Policies are ordered by IQM score. The score intervals "
-              "are over runs (seeds): a policy that scores the same on every seed, as the deterministic "
-              "baselines do, gets a zero-width interval; the intervals of the figures resample episodes "
-              "within each run and show the uncertainty from the finite set of test episodes."),
+        ("p", "The score of a run (env, policy, seed) is its normalised mean return over its episodes, paired "
+              "with the references on the same episodes: (mean R − mean R_all-robot) / (mean R_oracle − mean "
+              "R_all-robot), the fraction of the oracle's gain over the robot alone that the policy captures; "
+              "0 = no better than the robot alone, 1 = the hindsight oracle. Within a block every policy plays "
+              "the same episodes, so ranking by score is ranking by mean return. (A mean of per-episode ratios "
+              "would weigh an episode where the oracle gains little as much as one where it gains a lot, and "
+              "can rank a policy below the robot alone while its mean return is higher.) IQM is the "
+              "interquartile mean of the scores over runs, the mean score their mean, with 95% stratified "
+              "bootstrap intervals in brackets. Terms and returns are in reward units per episode (the loss and "
+              "cost terms are the negative parts of the return). Policies are ordered by IQM score. The score "
+              "intervals are over runs (seeds): a policy that scores the same on every seed, as the "
+              "deterministic baselines do, gets a zero-width interval; the intervals of the figures resample "
+              "episodes within each run and show the uncertainty from the finite set of test episodes."),
     ]
 
 
@@ -186,15 +191,18 @@ def _block_section(block: BlockResult) -> list[Block]:
                                   "these scores are not comparable with the others'."))
     unscored = [f"{r.algo} {r.episodes - r.scored}" for r in block.table.itertuples(index=False) if r.scored < r.episodes]
     if unscored:
-        blocks.append(("p", "Episodes without a score (the oracle did no better than all-robot there, so the "
-                            "score is undefined) are left out of the scores: " + ", ".join(unscored) + "."))
+        blocks.append(("p", "Runs without a score (the oracle's mean return on their episodes is no higher than "
+                            "all-robot's, so there is no gain to normalise by) are left out of the scores; "
+                            "episodes in them: " + ", ".join(unscored) + "."))
     blocks += [("p", note) for note in block.notes]
     blocks += _link_blocks(block)
     poi = _poi_table(block)
     if poi is not None:
         blocks += [("h3", f"{block.label}: probability of improvement"),
-                   ("p", "P(row > column): the chance that a run of the row's policy scores higher than a run "
-                         "of the column's, ties counting one half, with 95% bootstrap intervals."),
+                   ("p", "P(row > column): the chance that the row's policy gets a higher return than the "
+                         "column's on the same episode (same trace, budget fraction and trial; every run of the "
+                         "one against every run of the other), ties counting one half, with 95% bootstrap "
+                         "intervals (episodes and each policy's runs resampled)."),
                    ("table", poi)]
     blocks.append(("h3", f"{block.label}: figures"))
     blocks.extend(("figure", fig) for fig in block.figures)
@@ -275,7 +283,7 @@ def _provenance(analysis: Analysis, command: str) -> list[Block]:
         f"matplotlib {matplotlib.__version__})",
     ]
     recorded = [run.get("versions", {}) for run in results.runs.values()]
-    keys = ["offbench", "git_commit", "torch", "torchrl", "tensordict", "numpy", "pandas", "python"]
+    keys = ["offbench", "git_commit", "torch", "torchrl", "tensordict", "numpy", "pandas", "python", "cpu"]
     items.append("runs made with (from their run.json): " + "; ".join(
         f"{k} {_distinct([v.get(k) for v in recorded])}" for k in keys
     ))
@@ -292,11 +300,13 @@ def _provenance(analysis: Analysis, command: str) -> list[Block]:
     )
     items.extend(_protocol_lines(analysis))
     items.append(
-        "statistics: per-run score = mean normalised score over the run's episodes; IQM (interquartile "
-        f"mean, fractionally trimmed), mean and median over runs; {CONFIDENCE:.0%} percentile intervals from a "
-        f"stratified bootstrap (scipy.stats.bootstrap; runs resampled with replacement within each block), "
-        f"{analysis.reps} resamples, seed {analysis.seed}; P(X > Y) as rliable defines it (Mann-Whitney statistic "
-        "over unpaired per-run scores); figure intervals resample episodes within each run"
+        "statistics: per-run score = normalised mean return over the run's paired episodes, (mean R − mean "
+        "R_all-robot) / (mean R_oracle − mean R_all-robot); IQM (interquartile mean, fractionally trimmed), mean "
+        f"and median over runs; {CONFIDENCE:.0%} percentile intervals from a stratified bootstrap "
+        "(scipy.stats.bootstrap; runs resampled with replacement within each block), "
+        f"{analysis.reps} resamples, seed {analysis.seed}; P(X > Y) on paired episode returns (episodes and runs "
+        "resampled); figure intervals resample episodes within each run; the performance profiles are of "
+        "per-episode normalised returns"
     )
     blocks: list[Block] = [("h2", "Provenance"), ("list", items)]
     for block in analysis.blocks:

@@ -1,8 +1,8 @@
 """Figures for reports: seaborn/matplotlib on the Agg canvas, one PNG per figure.
 
 Per block: the episode returns per policy (the paper's figure 5), the loss and cost terms with 95%
-intervals (figure 6), score against budget fraction, accuracy against cost (a Pareto view), the
-performance profile, learning curves (every learner on one frames axis) and, for link scenarios,
+intervals (figure 6), the score (normalised mean return) against budget fraction, accuracy against
+cost (a Pareto view), the performance profile of per-episode normalised returns, learning curves (every learner on one frames axis) and, for link scenarios,
 the cloud-answer delays per policy; per env with several link settings, score against link
 capacity. Figures never touch pyplot's global state, and their bytes depend only on the data and
 the seed (no software tag, a deterministic palette re-encoding).
@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from offbench import stat_tables, stats
+from offbench import paired, stat_tables, stats
 from offbench.report.analysis import CONFIDENCE, BlockResult, CapacitySweep, Figure, int_seed
 from offbench.report.loading import ReportError
 
@@ -138,13 +138,21 @@ class Plots:
                        "resampled within each run; the paper's figure 6).",
                        self._render(draw, 7.0, self._height(len(block.order))))
 
+    def _normalized_ci(self, frame: pd.DataFrame, *names: object) -> stats.Interval:
+        """Normalised mean return with a bootstrap interval: episodes resampled within each run."""
+        strata = [(g["return"], g["robot_return"], g["oracle_return"]) for _, g in frame.groupby("run_id", sort=True)]
+        if not strata:
+            return stats.Interval(np.nan, np.nan, np.nan)
+        return paired.normalized_mean_interval(strata, reps=self.reps, confidence=CONFIDENCE,
+                                               seed=stats.derive_rng(self.seed, *names))
+
     def score_by_budget(self, block: BlockResult) -> Figure:
-        """Mean normalised score per budget fraction, one line per policy."""
+        """The score (normalised mean return) within each budget fraction, one line per policy."""
         fracs = sorted(block.episodes["budget_frac"].unique())
         curves = {}
         for algo in block.order:
             mine = block.episodes[block.episodes["algo"] == algo]
-            curves[algo] = [self._mean_ci(mine[mine["budget_frac"] == f], "score", "budget", block.label, algo, f)
+            curves[algo] = [self._normalized_ci(mine[mine["budget_frac"] == f], "budget", block.label, algo, f)
                             for f in fracs]
 
         def draw(ax) -> None:
@@ -154,13 +162,15 @@ class Plots:
                 ax.fill_between(fracs, [p.low for p in points], [p.high for p in points],
                                 color=self.palette[algo], alpha=0.15, linewidth=0)
             ax.axhline(0.0, color="black", linewidth=0.6)
-            ax.set_title(f"{block.label}: normalised score against cloud budget (mean, 95% CI)")
+            ax.set_title(f"{block.label}: score against cloud budget (95% CI)")
             ax.set_xlabel("cloud budget N_budget / T (fraction of steps)")
-            ax.set_ylabel("normalised score (0 = all-robot, 1 = oracle)")
+            ax.set_ylabel("normalised mean return (0 = all-robot, 1 = oracle)")
             ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), title="policy")
 
-        return Figure(f"{block.slug}-score-by-budget.png", f"{block.label}: mean normalised score per budget "
-                       "fraction, with 95% bootstrap bands.", self._render(draw, 7.5, 3.8))
+        return Figure(f"{block.slug}-score-by-budget.png", f"{block.label}: the score within each budget fraction: "
+                       "the normalised mean return (mean R − mean R_all-robot) / (mean R_oracle − mean R_all-robot) "
+                       "over the fraction's episodes, with 95% bootstrap bands (episodes resampled within each run).",
+                       self._render(draw, 7.5, 3.8))
 
     def pareto(self, block: BlockResult) -> Figure:
         """Mean accuracy against mean query cost, with the Pareto front of the non-oracle policies."""
@@ -190,10 +200,10 @@ class Plots:
                        self._render(draw, 7.5, 4.0))
 
     def profile(self, block: BlockResult) -> Figure:
-        """The performance profile of episode scores per policy, with bands over runs."""
-        taus = _profile_taus(block.episodes["score"])
+        """The performance profile of per-episode normalised returns per policy, with bands over runs."""
+        taus = _profile_taus(block.episodes["episode_score"])
         profiles = stat_tables.performance_profiles(
-            block.episodes, taus, by="algo", stratum="block", run="run_id", value="score", reps=self.reps,
+            block.episodes, taus, by="algo", stratum="block", run="run_id", value="episode_score", reps=self.reps,
             confidence=CONFIDENCE, seed=int_seed(self.seed, "profile", block.label),
         )
 
@@ -204,13 +214,16 @@ class Plots:
                     continue
                 ax.plot(mine["tau"], mine["point"], color=self.palette[algo], linewidth=1.2, label=algo)
                 ax.fill_between(mine["tau"], mine["low"], mine["high"], color=self.palette[algo], alpha=0.15, linewidth=0)
-            ax.set_title(f"{block.label}: performance profile of episode scores (95% bands over runs)")
-            ax.set_xlabel("normalised score threshold τ")
-            ax.set_ylabel("fraction of episodes with score > τ")
+            ax.set_title(f"{block.label}: performance profile of per-episode normalised returns (95% bands)")
+            ax.set_xlabel("per-episode normalised return threshold τ (not the score)")
+            ax.set_ylabel("fraction of episodes above τ")
             ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), title="policy")
 
-        return Figure(f"{block.slug}-profile.png", f"{block.label}: fraction of episodes scoring above each "
-                       "threshold (rliable's performance profile), with 95% bootstrap bands.",
+        return Figure(f"{block.slug}-profile.png", f"{block.label}: fraction of episodes whose per-episode "
+                       "normalised return (R − R_all-robot) / (R_oracle − R_all-robot) is above each threshold "
+                       "(rliable's performance profile), with 95% bootstrap bands over runs. This is a "
+                       "distribution of episodes, not the score (a normalised mean return); episodes where the "
+                       "oracle gains nothing over all-robot have no value and are left out.",
                        self._render(draw, 7.5, 3.8))
 
     def learning_curves(self, block: BlockResult) -> Figure:
@@ -278,13 +291,13 @@ class Plots:
             if not numeric:
                 ax.set_xticks(range(len(configs)), [f"setting {i + 1}" for i in range(len(configs))])
             ax.axhline(0.0, color="black", linewidth=0.6)
-            ax.set_title(f"{title}: normalised score against link capacity (IQM, 95% CI)")
+            ax.set_title(f"{title}: score against link capacity (IQM over runs, 95% CI)")
             ax.set_xlabel(f"link capacity (env.network.{key})" if numeric else "link setting (env options, listed below)")
-            ax.set_ylabel("normalised score (0 = all-robot, 1 = oracle)")
+            ax.set_ylabel("normalised mean return (0 = all-robot, 1 = oracle)")
             ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), title="policy")
 
         legend = "" if numeric else " Settings: " + "; ".join(f"{i + 1} = {c}" for i, c in enumerate(configs)) + "."
-        return Figure(f"{sweep.slug}.png", f"{title}: IQM of the normalised score per policy for each link setting "
+        return Figure(f"{sweep.slug}.png", f"{title}: IQM over runs of the score (normalised mean return) per policy for each link setting "
                       "(each setting scored against its own all-robot and oracle runs)." + legend,
                       self._render(draw, 7.5, 3.8))
 
@@ -292,7 +305,7 @@ class Plots:
 def block_figures(block: BlockResult, plots: Plots) -> list[Figure]:
     """Every figure of one block, in page order."""
     figures = [plots.returns_boxplot(block), plots.terms_bars(block), plots.score_by_budget(block), plots.pareto(block)]
-    if block.episodes["score"].notna().any():
+    if block.episodes["episode_score"].notna().any():
         figures.append(plots.profile(block))
     if block.curves:
         figures.append(plots.learning_curves(block))
@@ -342,7 +355,7 @@ def pareto_front(cost: np.ndarray, accuracy: np.ndarray) -> np.ndarray:
 
 
 def _profile_taus(scores: pd.Series) -> np.ndarray:
-    """Thresholds from a low quantile of the scores (clipped to [-2, 0]) up to 1, the oracle."""
+    """Thresholds from a low quantile of the per-episode values (clipped to [-2, 0]) up to 1, the oracle."""
     finite = scores[np.isfinite(scores)]
     low = float(np.clip(np.floor(np.quantile(finite, 0.05) * 4) / 4, -2.0, 0.0)) if len(finite) else 0.0
     return np.linspace(low, 1.0, 61)
