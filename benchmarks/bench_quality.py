@@ -1,4 +1,4 @@
-"""Quality benchmark of the learning algorithms: normalised score after the default training budget.
+"""Quality benchmark of the learning algorithms: the score after the default training budget.
 
     python benchmarks/bench_quality.py                                   # everything (hours)
     python benchmarks/bench_quality.py --algos a2c-lstm --envs Faces-v0 --seeds 0
@@ -6,8 +6,8 @@
 
 Trains each algorithm with its default config (``algorithms/configs/<algo>.toml``: at most 10
 minutes of training) on each env and seed, evaluates it on the paper's protocol, and prints per
-(algorithm, env): the normalised score (mean over the 2,000 paired episodes of each seed, then over
-seeds) with a 95% percentile bootstrap interval over seeds, the training frames per second, frames
+(algorithm, env): the score (each seed's normalised mean return over its 2,000 paired episodes,
+then the mean over seeds) with a 95% percentile bootstrap interval over seeds, the training frames per second, frames
 and seconds, and how many runs the time limit stopped. The numbers come from
 ``offbench.scores.summary_table``, the aggregation every offbench leaderboard uses.
 Targets: a2c-lstm >= 0.73 (the published policy), the best learned policy >= 0.90. Runs go to
@@ -51,7 +51,7 @@ def main() -> None:
     results = load_results(args.out)
     for line in results.left_out():
         print(f"left out: {line}")
-    # The one aggregation every leaderboard uses: per-run mean scores, intervals over runs.
+    # The one aggregation every leaderboard uses: per-run normalised mean returns, intervals over runs.
     table = summary_table(results.episodes, results.runs).set_index(["env_id", "algo"])
     print("\n| algorithm | env | score (mean over seeds) | 95% bootstrap CI | seeds | train frames/s | frames | train s | stopped by time limit |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")

@@ -5,7 +5,8 @@
 
 Every learning algorithm of the registry is trained on Faces-v0 with seed 0 and the default
 benchmark's quick budget (each learner's own, ``AlgoEntry.quick_frames``), as ``offbench run --quick`` does, and evaluated on the
-paper's protocol (2,000 paired episodes); ``quality_score[<algo>]`` is its mean normalised score.
+paper's protocol (2,000 paired episodes); ``quality_score[<algo>]`` is its score, the normalised
+mean return over those episodes.
 The time limit is raised (``--time-limit 3600``) so that only the frame budget ends training.
 Training is seeded, so on one machine the score is the same on every run (the compare table then
 says ``same``); another machine (other float rounding, other library builds) can train a
@@ -49,7 +50,7 @@ def results_dir(tmp_path_factory) -> Path:
 
 @pytest.mark.parametrize("algo", [entry.id for entry in algo_registry.entries() if entry.learns])
 def test_quick_score(benchmark, algo: str, results_dir: Path) -> None:
-    """Mean normalised score after the quick training budget, on a fixed env and seed."""
+    """The score (normalised mean return) after the quick training budget, on a fixed env and seed."""
     benchmark.group = "quality"
     load_before = load_average()
     result = benchmark.pedantic(
@@ -73,7 +74,7 @@ def test_quick_score(benchmark, algo: str, results_dir: Path) -> None:
     row = table[table["algo"] == algo].iloc[0]
     record(benchmark, Measurement(
         name=f"quality_score[{algo}]", group="quality", value=round(float(row["score"]), 4),
-        direction="higher", unit=f"mean normalised score on {QUALITY_ENV}, seed {QUALITY_SEED}, quick budget",
+        direction="higher", unit=f"normalised mean return on {QUALITY_ENV}, seed {QUALITY_SEED}, quick budget",
         tolerance=SCORE_TOLERANCE,
         detail={"env": QUALITY_ENV, "seed": QUALITY_SEED, "episodes": int(row["episodes"]),
                 "mean_return": round(float(row["mean_return"]), 3), "train_frames": train["frames"],
