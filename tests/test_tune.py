@@ -173,6 +173,7 @@ def test_a_heuristic_study_writes_resumes_and_never_reads_test(tmp_path, capsys,
     assert set(split_spy) == {"val"}
 
 
+@pytest.mark.slow
 def test_a_learner_study_trains_reports_and_writes_a_loadable_override(tmp_path, capsys, split_spy):
     from offbench.algorithms.ppo import PPOConfig
 
@@ -198,7 +199,7 @@ def test_a_learner_study_trains_reports_and_writes_a_loadable_override(tmp_path,
     assert "| ppo | Faces-v0 | num_envs = 16, lr = " in out and "3,072 frames (custom)" in out
 
 
-def test_pruner_reports_leave_training_unchanged(tmp_path):
+def test_pruner_reports_leave_training_unchanged(tmp_path, split_spy):
     """The same trial with and without intermediate val reports trains the same policy: the
     final val return is identical to the last bit."""
     from offbench.tuning import _Objective, plan_study
@@ -216,6 +217,7 @@ def test_pruner_reports_leave_training_unchanged(tmp_path):
     assert {"report_1_frames", "report_2_frames", "report_3_frames"} <= set(attrs)
     assert not any(k.startswith("report_") for k in plain)
     assert with_reports == without
+    assert set(split_spy) == {"train", "val"}
 
 
 def test_a_space_the_config_class_refuses_is_infeasible_not_trained(tmp_path, capsys):
@@ -228,3 +230,29 @@ def test_a_space_the_config_class_refuses_is_infeasible_not_trained(tmp_path, ca
     assert "infeasible (ppo: option 'minibatches' (4) cannot exceed num_envs (2)" in out
     _, study = _study(study_dir)
     assert study.trials[0].state == optuna.trial.TrialState.PRUNED
+
+
+def test_every_documented_tune_command_plans(monkeypatch, tmp_path, capsys):
+    """Each `offbench tune` line of the README's and docs' code blocks parses and passes every check
+    (the study itself is stubbed out)."""
+    import shlex
+
+    import offbench.tune_command
+
+    root = Path(__file__).resolve().parents[1]
+    lines, fenced = [], False
+    for doc in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
+        for line in doc.read_text(encoding="utf-8").splitlines():
+            if line.lstrip().startswith("```"):
+                fenced = not fenced
+            elif fenced and line.strip().startswith("offbench tune"):
+                lines.append(line.split("  #")[0].strip())
+    assert len(lines) >= 4
+
+    def stop(spec, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(offbench.tune_command, "run_study", stop)
+    for line in lines:
+        code, _, err = _tune([*shlex.split(line)[2:], "--study-dir", str(tmp_path)], capsys)
+        assert code == 130, (line, err)
