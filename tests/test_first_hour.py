@@ -329,9 +329,13 @@ def _section(text: str, title: str) -> str:
 def test_reports_readme_gives_the_figures_of_the_committed_reports():
     section = _section((ROOT / "reports" / "README.md").read_text(encoding="utf-8"), "The copies committed now")
     flat = " ".join(section.split())
-    policies = int(re.search(r"all (\d+) registered policies", flat)[1])
+    policies = int(re.search(r"all (\d+) (?:registered policies|policies registered when they were made)", flat)[1])
     runs, episodes = re.search(r"(\d+) runs, ([\d,]+) episodes each", flat).groups()
-    assert policies == len(algo_registry.ids())
+    # Policies registered after the reports were made are named; every other one is in them.
+    since = re.search(r"every registered policy but ([a-z0-9, -]+?), added since", flat)
+    later = set(since[1].replace(" and ", ", ").split(", ")) if since else set()
+    assert later <= set(algo_registry.ids())
+    assert policies == len(algo_registry.ids()) - len(later)
     for name in ("default", "full"):
         held = _leaderboard_figures(ROOT / "reports" / name)
         assert (held["policies"], held["runs"], held["episodes"]) == (policies, int(runs), int(episodes.replace(",", ""))), name
