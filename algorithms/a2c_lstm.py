@@ -142,5 +142,6 @@ A2C_LSTM = AlgoEntry(
     wrap_env=wrap_env,
     load=weights_loader("a2c-lstm"),
     splits=("train",),
+    frames_per_second=20_000,
     **A2CLSTMConfig.entry_fields(),
 )

@@ -159,5 +159,6 @@ DQN = AlgoEntry(
     train=train_dqn,
     load=weights_loader("dqn"),
     splits=("train",),
+    frames_per_second=8_500,
     **DQNConfig.entry_fields(),
 )

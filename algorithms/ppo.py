@@ -139,6 +139,7 @@ PPO = AlgoEntry(
     train=train_ppo,
     load=weights_loader("ppo"),
     splits=("train",),
+    frames_per_second=10_500,
     **PPOConfig.entry_fields(),
 )
 PPO_LSTM = AlgoEntry(
@@ -149,5 +150,6 @@ PPO_LSTM = AlgoEntry(
     wrap_env=_wrap_lstm,
     load=weights_loader("ppo-lstm"),
     splits=("train",),
+    frames_per_second=21_000,
     **PPOLSTMConfig.entry_fields(),
 )

@@ -98,12 +98,16 @@ def _cell_splits(entry: AlgoEntry) -> list[str]:
     return ["test", *entry.used_splits]
 
 
+#: The training speed assumed for a learner that declares none (``AlgoEntry.frames_per_second``).
+DEFAULT_FRAMES_PER_SECOND = 10_000.0
+
+
 def estimate_seconds(entry: AlgoEntry, config: dict[str, Any]) -> float:
     """A rough wall-time estimate of one cell, for the size warning (not a promise)."""
     seconds = 5.0
     if entry.learns:
         frames = float(config.get("frames", 1_000_000))
-        seconds += frames / 10_000.0
+        seconds += frames / float(entry.frames_per_second or DEFAULT_FRAMES_PER_SECOND)
         limit = config.get("time_limit")
         if limit is not None and math.isfinite(float(limit)):
             seconds = min(seconds, float(limit) + 30.0)

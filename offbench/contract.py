@@ -11,6 +11,7 @@ points is :mod:`offbench.registry`'s job, and fingerprinting their code :mod:`of
 from __future__ import annotations
 
 import inspect
+import math
 import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -168,6 +169,9 @@ class AlgoEntry:
         quick_frames: the learner's **quick** training budget in frames (``--quick`` and the
             default benchmark), chosen so that it trains in about a minute on one core and is
             seeded like the full budget; None: :data:`offbench.grid.QUICK_TRAIN` (250,000).
+        frames_per_second: a learner's expected training speed with one torch thread, for the
+            first estimate of a run's time left and for the order cells start in (longest first);
+            a run refines it from the speed it measures. None: 10,000. It changes no result.
     """
 
     id: str
@@ -186,6 +190,7 @@ class AlgoEntry:
     splits: tuple[str, ...] | None = None
     sweep_size: Callable[[dict[str, Any]], int] | None = None
     quick_frames: int | None = None
+    frames_per_second: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.id, str) or not _ALGO_ID.match(self.id):
@@ -205,6 +210,12 @@ class AlgoEntry:
                     f"algorithm {self.id!r}: splits may name 'train' and 'val' only, got {bad}"
                 )
             object.__setattr__(self, "splits", tuple(self.splits))
+        if self.frames_per_second is not None and not (
+            isinstance(self.frames_per_second, (int, float)) and not isinstance(self.frames_per_second, bool)
+            and math.isfinite(self.frames_per_second) and self.frames_per_second > 0
+        ):
+            raise RegistrationError(f"algorithm {self.id!r}: frames_per_second must be a positive number, "
+                                    f"not {self.frames_per_second!r}")
         if self.quick_frames is not None:
             if self.train is None:
                 raise RegistrationError(f"algorithm {self.id!r}: quick_frames is for learners (it has no train)")

@@ -56,8 +56,12 @@ def test_each_learner_is_estimated_from_its_own_frames_per_second():
     dqn = [_checked("dqn", s, frames=1_000_000, time_limit=None) for s in (0, 1)]
     fixed = [_checked("all-cloud", s) for s in (0, 1)]
     times = CellTimes([*ppo, half, capped, *dqn, *fixed])
-    # Before anything finished: the harness's first estimate (offbench.checking.estimate_seconds).
-    assert times.seconds(ppo[1].cell.run_id) == pytest.approx(5 + 1_000_000 / 10_000) and not times.measured
+    # Before anything finished: the harness's first estimate (offbench.checking.estimate_seconds),
+    # from the speed each learner declares (AlgoEntry.frames_per_second).
+    ppo_prior = 5 + 1_000_000 / algo_registry.get("ppo").frames_per_second
+    dqn_prior = 5 + 1_000_000 / algo_registry.get("dqn").frames_per_second
+    assert times.seconds(ppo[1].cell.run_id) == pytest.approx(ppo_prior) and not times.measured
+    assert times.seconds(dqn[1].cell.run_id) == pytest.approx(dqn_prior) != pytest.approx(ppo_prior)
 
     times.finished(ppo[0].cell.run_id, 60.0, {"train": {"frames": 1_000_000, "seconds": 50.0}})  # 20,000 frames/s
     assert times.measured
@@ -65,7 +69,7 @@ def test_each_learner_is_estimated_from_its_own_frames_per_second():
     assert times.seconds(half.cell.run_id) == pytest.approx(10 + 500_000 / 20_000)
     assert times.seconds(capped.cell.run_id) == pytest.approx(10 + 100)  # its time limit stops training
     # dqn has not finished a cell: its first estimate, scaled as the finished learner compared with its own.
-    assert times.seconds(dqn[1].cell.run_id) == pytest.approx(105 * 60 / 105)
+    assert times.seconds(dqn[1].cell.run_id) == pytest.approx(dqn_prior * 60 / ppo_prior)
 
     times.finished(dqn[0].cell.run_id, 210.0, {"train": {"frames": 1_000_000, "seconds": 200.0}})  # 5,000 frames/s
     assert times.seconds(dqn[1].cell.run_id) == pytest.approx(210.0)
@@ -73,6 +77,14 @@ def test_each_learner_is_estimated_from_its_own_frames_per_second():
 
     times.finished(fixed[0].cell.run_id, 2.0, None)
     assert times.seconds(fixed[1].cell.run_id) == pytest.approx(2.0)
+
+
+def test_a_declared_speed_must_be_a_positive_number():
+    from offbench.contract import AlgoEntry, RegistrationError
+
+    for bad in (0, -1.0, float("nan"), float("inf"), "fast", True):
+        with pytest.raises(RegistrationError, match="frames_per_second must be a positive number"):
+            AlgoEntry(id="x", description="x", build=lambda ctx: None, train=lambda *a: {}, frames_per_second=bad)
 
 
 def test_time_left_lays_the_cells_on_the_workers():
