@@ -395,17 +395,24 @@ def _cmd_traces_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_traces_link_examples(args: argparse.Namespace) -> int:
-    from offbench.envs.links.mahimahi import EXAMPLE_TRACES, read_mahimahi, write_example_traces
+    from offbench.envs.links.mahimahi import (
+        EXAMPLE_TRACES,
+        MAX_EXAMPLE_SECONDS,
+        MAX_KEY,
+        read_mahimahi,
+        write_example_traces,
+    )
 
     if not args.out.strip():
         raise BadInput("--out is empty")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out} exists and is not a directory")
-    if not (args.seconds > 0 and args.seconds < float("inf")):
-        raise BadInput(f"--seconds must be a finite number > 0, got {args.seconds}")
-    if args.key < 0:
-        raise BadInput("--key must be >= 0")
+    if not 0 < args.seconds <= MAX_EXAMPLE_SECONDS:
+        raise BadInput(f"--seconds must be a number in (0, {MAX_EXAMPLE_SECONDS:g}] (a trace loops, so an hour "
+                       f"is plenty), got {args.seconds:g}")
+    if not 0 <= args.key <= MAX_KEY:
+        raise BadInput(f"--key must be an integer in [0, 2**63 - 1] (link keys are int64), got {args.key}")
     for path in write_example_traces(out, seconds=args.seconds, key=args.key):
         times = read_mahimahi(path)
         mean = times.numel() * 1500 * 8 / 1e6 / (int(times[-1]) / 1000)

@@ -99,6 +99,9 @@ def test_example_traces_are_written_and_reproducible(tmp_path):
         ("-4\n", "line 1"),
         ("5\n7\n6\n", "line 3: time 6 ms is before"),
         ("0\n0\n", "loop period"),
+        # "²" passes str.isdigit() but not int(): named with its file and line, not int()'s words.
+        ("0\n5\n\u00b2\n10\n", "line 3: expected a whole number of ms >= 0, got '\u00b2'"),
+        ("0\n99999999999999999999999\n", r"line 2: time 99999999999999999999999 ms is beyond the largest, 1e\+12 ms"),
     ],
 )
 def test_format_errors_name_the_line(tmp_path, text, message):
@@ -116,3 +119,25 @@ def test_missing_file_and_bad_writes():
         write_mahimahi("/tmp/never-written.mahi", [3, 2])
     with pytest.raises(ValueError, match="less than one"):
         timestamps_from_rates(torch.zeros(5, dtype=torch.float64), 0.1)
+
+
+def test_a_trace_with_a_huge_period_replays_without_a_table_per_millisecond(tmp_path):
+    # Two opportunities 10**12 ms apart: counting them once took 8 bytes per millisecond (8 TB).
+    path = write_mahimahi(tmp_path / "sparse.mahi", [0, 10**12])
+    capacity = TraceCapacity(path)
+    rates = capacity.rates_mbps(torch.arange(3, dtype=torch.int64), 20, 0.1)
+    # At most one opportunity falls in the 2 s of an episode; a step that holds it carries 1,500 B.
+    assert rates.shape == (3, 20) and set(rates.unique().tolist()) <= {0.0, 1500 * 8 / 1e6 / 0.1}
+    assert capacity.period_ms == 10**12 and capacity.mean_mbps() > 0
+
+
+@pytest.mark.parametrize("seconds, key, message", [
+    (1e300, 0, r"seconds must be a number in \(0, 3600\]"),
+    (float("nan"), 0, "seconds must be a number"),
+    (60.0, 2**70, r"key must be an integer in \[0, 2\*\*63 - 1\]"),
+    (60.0, -1, "key must be an integer"),
+])
+def test_example_traces_refuse_sizes_and_keys_out_of_range_before_writing(tmp_path, seconds, key, message):
+    with pytest.raises(ValueError, match=message):
+        write_example_traces(tmp_path / "out", seconds=seconds, key=key)
+    assert not (tmp_path / "out").exists()

@@ -6,6 +6,7 @@ import json
 import tomllib
 
 import pytest
+import torch
 
 from offbench.envs.links import LINK_NAMES, CongestedLink, LinkSpecError, make_link, network_option, normalise_link_spec
 from offbench.envs.links.interface import InstantLink
@@ -75,11 +76,11 @@ BAD_SPECS = [
     ({"name": "markov", "stay": 2}, "option 'stay' must be a finite number in [0, 1]"),
     ({"name": "markov", "levels": "fast"}, "option 'levels' must be a list"),
     ({"name": "markov", "levels": []}, "option 'levels' must not be empty"),
-    ({"name": "markov", "levels": [5, -1]}, "option 'levels' must be a list of values, each a finite number > 0"),
+    ({"name": "markov", "levels": [5, -1]}, "option 'levels' must be a list of values, each a finite number in (0, 1000000]"),
     ({"name": "markov", "jump": "teleport"}, "option 'jump' must be one of uniform, neighbour"),
-    ({"name": "constant", "mbps": 0}, "option 'mbps' must be a finite number > 0"),
-    ({"name": "constant", "overhead": 0.5}, "option 'overhead' must be a finite number >= 1"),
-    ({"name": "constant", "timeout_steps": 0}, "option 'timeout_steps' must be an integer >= 1"),
+    ({"name": "constant", "mbps": 0}, "option 'mbps' must be a finite number in (0, 1000000]"),
+    ({"name": "constant", "overhead": 0.5}, "option 'overhead' must be a finite number in [1, 1000]"),
+    ({"name": "constant", "timeout_steps": 0}, "option 'timeout_steps' must be an integer in [1, 1000000]"),
     ({"name": "constant", "timeout_steps": 2.5}, "option 'timeout_steps' must be an integer"),
     ({"name": "constant", "compute_seconds": -1.0}, "option 'compute_seconds'"),
     ({"name": "constant", "loss": "erasure"}, "unknown loss model 'erasure'"),
@@ -92,10 +93,45 @@ BAD_SPECS = [
     ({"name": "trace", "path": "/nonexistent/up.mahi"}, "does not exist"),
     ({"name": "shared", "uplink": "shared"}, "unknown shared uplink capacity model 'shared'"),
     ({"name": "shared", "uplink": {"name": "markov", "stay": -1}}, "shared uplink 'markov': option 'stay'"),
-    ({"name": "shared", "robots": 0}, "option 'robots' must be an integer >= 1"),
+    ({"name": "shared", "robots": 0}, "option 'robots' must be an integer in [1, 32]"),
     ({"name": "shared", "active": 0.9, "burst_steps": 2}, "burst_steps 2 is too short for active 0.9"),
     ({"name": "shared", "mbps": 10}, "network 'shared' has no option 'mbps'"),
+    # Limits that keep what is derived from a number representable (docs/network.md): without them
+    # these were accepted and wrong (an arrival step that overflows int64 makes every answer
+    # instant, a timeout of 2**63 - 1 steps wraps around) or failed every cell (sigma**2
+    # overflowing a float, a million robots exhausting memory).
+    ({"name": "constant", "compute_seconds": 1e300}, "option 'compute_seconds' must be a finite number in [0, 3600]"),
+    ({"name": "constant", "downlink_seconds": 1e18}, "option 'downlink_seconds' must be a finite number in [0, 3600]"),
+    ({"name": "constant", "timeout_steps": 2**63 - 1}, "option 'timeout_steps' must be an integer in [1, 1000000]"),
+    ({"name": "constant", "timeout_steps": 2**70}, "option 'timeout_steps' must be an integer in [1, 1000000]"),
+    ({"name": "constant", "mbps": 1e308}, "option 'mbps' must be a finite number in (0, 1000000]"),
+    ({"name": "markov", "levels": [1e308]}, "option 'levels' must be a list of values, each a finite number in (0, 1000000]"),
+    ({"name": "markov", "sigma": 1e200}, "option 'sigma' must be a finite number in [0, 10]"),
+    ({"name": "constant", "overhead": 1e308}, "option 'overhead' must be a finite number in [1, 1000]"),
+    ({"name": "shared", "robots": 10**6}, "option 'robots' must be an integer in [1, 32]"),
+    ({"name": "shared", "burst_steps": 1e300}, "option 'burst_steps' must be a finite number in [1, 1000000000]"),
+    ({"name": "shared", "demand_mbps": 1e308}, "option 'demand_mbps' must be a finite number in (0, 1000000]"),
+    ({"name": "shared", "uplink": {"name": "trace", "path": "x", "scale": 1e300}}, "option 'scale' must be a finite number in (0, 1000000]"),
 ]
+
+
+def test_every_number_at_its_limit_gives_a_sound_plan():
+    """At every upper limit the plan is still exact: steps in int64 that keep the plan's rules, the
+    arrivals and timeouts where the formulas put them (no overflow to an instant answer, no wrap)."""
+    keys = torch.arange(4, dtype=torch.int64)
+    payload = torch.full((4, 6), 426_000.0)
+    slow = make_link({"name": "constant", "mbps": 1e6, "compute_seconds": 3600, "downlink_seconds": 3600})
+    plan = slow.plan(keys, payload)
+    # Ready 7,200 s (72,000 steps) plus the upload's 4 microseconds after the send: the next step.
+    assert (plan.arrival - torch.arange(6) == 72_001).all()
+    lossy = make_link({"name": "constant", "timeout_steps": 1_000_000,
+                       "loss": {"name": "gilbert-elliott", "p": 1.0, "r": 0.01, "loss_good": 1.0, "loss_bad": 1.0}})
+    plan = lossy.plan(keys, payload)
+    assert (plan.arrival == -1).all() and (plan.free_at == torch.arange(6) + 1_000_000).all()
+    for spec in ({"name": "markov", "sigma": 10.0, "levels": [1e6]}, {"name": "shared", "robots": 32, "burst_steps": 1e9},
+                 {"name": "constant", "mbps": 1e-300, "overhead": 1000.0}):
+        plan = make_link(spec).plan(keys, payload)
+        assert plan.arrival.dtype == torch.int64 and bool((plan.free_at > torch.arange(6)).all())
 
 
 @pytest.mark.parametrize("spec, message", BAD_SPECS)

@@ -26,10 +26,22 @@ import torch
 from offbench.envs.links.keyed import keyed_normal, keyed_uniform, stream_id
 from offbench.envs.links.mahimahi import MAHIMAHI_PACKET_BYTES, read_mahimahi
 
-__all__ = ["CapacityModel", "ConstantCapacity", "MarkovCapacity", "TraceCapacity", "JUMPS"]
+__all__ = ["CapacityModel", "ConstantCapacity", "MarkovCapacity", "TraceCapacity", "JUMPS", "MAX_MBPS", "MAX_SIGMA",
+           "MAX_SCALE"]
 
 #: How a Markov capacity leaves its level: to any other level, or to an adjacent one.
 JUMPS = ("uniform", "neighbour")
+
+# Limits of the capacity parameters (docs/network.md lists them with their reasons):
+#: Largest capacity, Mbit/s (a constant ``mbps``, a Markov level, a shared ``demand_mbps``): a
+#: Tbit/s, ten thousand times a fast radio uplink. The bytes per step and their sums over the
+#: followed horizon stay finite (1e308 Mbit/s overflows them to inf, and inf - inf is NaN).
+MAX_MBPS = 1e6
+#: Largest Markov ``sigma``: beyond 10 almost every step carries nothing (the median step gets
+#: exp(-sigma**2 / 2) = 2e-22 of its level); ``sigma**2`` itself overflows a float from 1.3e154.
+MAX_SIGMA = 10.0
+#: Largest trace ``scale``: a million times the recorded rates, which keeps them finite.
+MAX_SCALE = 1e6
 
 _STREAM_START = stream_id("capacity.markov.start")
 _STREAM_STAY = stream_id("capacity.markov.stay")
@@ -76,8 +88,8 @@ class ConstantCapacity(CapacityModel):
     name = "constant"
 
     def __init__(self, mbps: float) -> None:
-        if not (math.isfinite(mbps) and mbps > 0):
-            raise ValueError(f"capacity mbps must be a finite number > 0, got {mbps!r}")
+        if not (math.isfinite(mbps) and 0 < mbps <= MAX_MBPS):
+            raise ValueError(f"capacity mbps must be a number in (0, {MAX_MBPS:g}], got {mbps!r}")
         self.mbps = float(mbps)
 
     def rates_mbps(self, keys: torch.Tensor, steps: int, step_seconds: float) -> torch.Tensor:
@@ -127,12 +139,12 @@ class MarkovCapacity(CapacityModel):
         jump: str = "uniform",
     ) -> None:
         levels = tuple(float(v) for v in levels)
-        if not levels or not all(math.isfinite(v) and v > 0 for v in levels):
-            raise ValueError(f"markov levels must be finite numbers > 0, got {levels!r}")
+        if not levels or not all(math.isfinite(v) and 0 < v <= MAX_MBPS for v in levels):
+            raise ValueError(f"markov levels must be numbers in (0, {MAX_MBPS:g}], got {levels!r}")
         if not 0.0 <= stay <= 1.0:
             raise ValueError(f"markov stay must lie in [0, 1], got {stay!r}")
-        if not (math.isfinite(sigma) and sigma >= 0):
-            raise ValueError(f"markov sigma must be a finite number >= 0, got {sigma!r}")
+        if not (math.isfinite(sigma) and 0 <= sigma <= MAX_SIGMA):
+            raise ValueError(f"markov sigma must be a number in [0, {MAX_SIGMA:g}], got {sigma!r}")
         if jump not in JUMPS:
             raise ValueError(f"markov jump must be one of {', '.join(JUMPS)}, got {jump!r}")
         self.levels = levels
@@ -232,22 +244,22 @@ class TraceCapacity(CapacityModel):
     name = "trace"
 
     def __init__(self, path: str | Path, scale: float = 1.0) -> None:
-        if not (math.isfinite(scale) and scale > 0):
-            raise ValueError(f"trace scale must be a finite number > 0, got {scale!r}")
+        if not (math.isfinite(scale) and 0 < scale <= MAX_SCALE):
+            raise ValueError(f"trace scale must be a number in (0, {MAX_SCALE:g}], got {scale!r}")
         self.path = Path(path)
         self.scale = float(scale)
         timestamps = read_mahimahi(self.path)
         self.period_ms = int(timestamps[-1])
-        # Opportunities per millisecond of the period: an opportunity at the period itself is the
-        # first of the next loop (phase 0), as in Mahimahi.
-        per_ms = torch.bincount(timestamps % self.period_ms, minlength=self.period_ms)
-        self._before = torch.cat([torch.zeros(1, dtype=torch.int64), torch.cumsum(per_ms, 0)])
+        # The opportunities' phases in the period, sorted: an opportunity at the period itself is
+        # the first of the next loop (phase 0), as in Mahimahi. Counting by search keeps memory to
+        # the trace's lines, whatever its period.
+        self._phases = torch.sort(timestamps % self.period_ms).values
         self.opportunities = int(timestamps.numel())
 
     def _count_before(self, ms: torch.Tensor) -> torch.Tensor:
         """Opportunities at whole milliseconds ``< ms`` of the looped trace (``ms`` int64 >= 0)."""
         loops, phase = torch.div(ms, self.period_ms, rounding_mode="floor"), ms % self.period_ms
-        return loops * self.opportunities + self._before[phase]
+        return loops * self.opportunities + torch.searchsorted(self._phases, phase.contiguous(), right=False)
 
     def offsets_ms(self, keys: torch.Tensor) -> torch.Tensor:
         """Where each episode starts in the looped trace.

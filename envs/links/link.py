@@ -32,7 +32,14 @@ from offbench.envs.links.interface import LOST, Link, LinkPlan
 from offbench.envs.links.loss import GilbertElliott
 from offbench.envs.links.sharing import CrossTraffic
 
-__all__ = ["CongestedLink", "ARRIVAL_TOLERANCE", "MAX_HORIZON_FACTOR"]
+__all__ = [
+    "CongestedLink",
+    "ARRIVAL_TOLERANCE",
+    "MAX_HORIZON_FACTOR",
+    "MAX_LATENCY_SECONDS",
+    "MAX_OVERHEAD",
+    "MAX_TIMEOUT_STEPS",
+]
 
 #: Slack (in steps) when rounding a ready time up to a decision step, so that float error in
 #: ``0.1 * 3`` does not push an answer that is ready exactly at a decision to the next one.
@@ -40,6 +47,20 @@ ARRIVAL_TOLERANCE = 1e-9
 
 #: Uploads are followed for at most this many times the episode's horizon.
 MAX_HORIZON_FACTOR = 512
+
+# Limits of the request parameters. Each keeps a derived quantity representable, and each is far
+# beyond any sensible value (docs/network.md lists them with their reasons):
+#: Largest ``compute_seconds`` and ``downlink_seconds``: an hour, longer than any episode. Their
+#: sum in steps, ``(compute + downlink) / step_seconds``, stays below 2**53 at any step of a
+#: microsecond or more, so the arrival step is an exact float64 and int64 (a latency of 1e300 s
+#: would overflow the int64 conversion and make every answer arrive at once).
+MAX_LATENCY_SECONDS = 3600.0
+#: Largest ``timeout_steps``: a million steps, longer than any episode (a lost request then holds
+#: the link to its end); ``t + timeout_steps`` stays far from int64's end (2**63 - 1 would wrap
+#: around to a negative step, and the link would be free after one step).
+MAX_TIMEOUT_STEPS = 1_000_000
+#: Largest ``overhead`` (wire bytes per payload byte): a thousand, beyond any protocol's headers.
+MAX_OVERHEAD = 1000.0
 
 
 class CongestedLink(Link):
@@ -75,13 +96,13 @@ class CongestedLink(Link):
         super().__init__(step_seconds)
         if not (math.isfinite(self.step_seconds) and self.step_seconds > 0):
             raise ValueError(f"step_seconds must be a finite number > 0, got {step_seconds!r}")
-        if not (math.isfinite(overhead) and overhead >= 1.0):
-            raise ValueError(f"overhead must be a finite number >= 1, got {overhead!r}")
+        if not (math.isfinite(overhead) and 1.0 <= overhead <= MAX_OVERHEAD):
+            raise ValueError(f"overhead must be a number in [1, {MAX_OVERHEAD:g}], got {overhead!r}")
         for label, value in (("compute_seconds", compute_seconds), ("downlink_seconds", downlink_seconds)):
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{label} must be a finite number >= 0, got {value!r}")
-        if int(timeout_steps) != timeout_steps or timeout_steps < 1:
-            raise ValueError(f"timeout_steps must be an integer >= 1, got {timeout_steps!r}")
+            if not (math.isfinite(value) and 0 <= value <= MAX_LATENCY_SECONDS):
+                raise ValueError(f"{label} must be a number in [0, {MAX_LATENCY_SECONDS:g}], got {value!r}")
+        if int(timeout_steps) != timeout_steps or not 1 <= timeout_steps <= MAX_TIMEOUT_STEPS:
+            raise ValueError(f"timeout_steps must be an integer in [1, {MAX_TIMEOUT_STEPS}], got {timeout_steps!r}")
         self.capacity = capacity
         self.loss = loss
         self.sharing = sharing

@@ -33,10 +33,22 @@ __all__ = [
     "capacity_trace",
     "EXAMPLE_TRACES",
     "write_example_traces",
+    "MAX_TRACE_MS",
+    "MAX_EXAMPLE_SECONDS",
+    "MAX_KEY",
 ]
 
 #: Bytes delivered per line of a Mahimahi trace.
 MAHIMAHI_PACKET_BYTES = 1500
+#: Largest time a trace line may hold, ms (about 32 years). An episode starts at a keyed offset
+#: ``u * period`` computed in float64, exact to the millisecond only below 2**53 ms; and the
+#: per-step counts stay far inside int64.
+MAX_TRACE_MS = 10**12
+#: Longest example trace :func:`write_example_traces` writes, s (an hour: at 40 Mbit/s that is
+#: 12 million lines, about 100 MB; the trace loops, so a longer one adds nothing but size).
+MAX_EXAMPLE_SECONDS = 3600.0
+#: Largest link key: keys are int64 (the keyed draws hash them in int64 torch ops).
+MAX_KEY = 2**63 - 1
 
 
 class TraceFormatError(ValueError):
@@ -71,11 +83,17 @@ def read_mahimahi(path: str | Path) -> torch.Tensor:
         item = line.strip()
         if not item:
             continue
-        if not item.isdigit():
+        # ASCII digits only: str.isdigit() also takes "²", which int() refuses.
+        if not (item.isascii() and item.isdigit()):
             raise TraceFormatError(
                 f"Mahimahi trace {path}, line {number}: expected a whole number of ms >= 0, got {item[:40]!r}"
             )
         value = int(item)
+        if value > MAX_TRACE_MS:
+            raise TraceFormatError(
+                f"Mahimahi trace {path}, line {number}: time {item[:40]} ms is beyond the largest, "
+                f"{MAX_TRACE_MS:.0e} ms (about 32 years)"
+            )
         if value < last:
             raise TraceFormatError(
                 f"Mahimahi trace {path}, line {number}: time {value} ms is before the previous line's {last} ms"
@@ -111,6 +129,8 @@ def write_mahimahi(path: str | Path, timestamps_ms: torch.Tensor | Sequence[int]
         times = times.to(torch.int64)
     if bool((times < 0).any()) or bool((times[1:] < times[:-1]).any()):
         raise TraceFormatError("Mahimahi times must be >= 0 and non-decreasing")
+    if int(times[-1]) > MAX_TRACE_MS:
+        raise TraceFormatError(f"Mahimahi times must be at most {MAX_TRACE_MS:.0e} ms")
     if int(times[-1]) == 0:
         raise TraceFormatError("the last Mahimahi time (the loop period) must be > 0 ms")
     return atomic_write_text(path, "\n".join(str(int(v)) for v in times.tolist()) + "\n")
@@ -155,7 +175,12 @@ def capacity_trace(model: CapacityModel, key: int, seconds: float, step_seconds:
 
     Returns:
         ``[n]`` int64 times in ms (see :func:`timestamps_from_rates`).
+
+    Raises:
+        ValueError: for ``seconds`` outside (0, :data:`MAX_EXAMPLE_SECONDS`] or a key outside
+            [0, :data:`MAX_KEY`].
     """
+    _check_example(seconds, key)
     steps = round(seconds / step_seconds)
     if steps < 1:
         raise ValueError(f"a trace needs at least one step, got {seconds} s")
@@ -180,12 +205,27 @@ def write_example_traces(out_dir: str | Path, *, seconds: float = 60.0, key: int
 
     Returns:
         The paths written.
+
+    Raises:
+        ValueError: for ``seconds`` outside (0, :data:`MAX_EXAMPLE_SECONDS`] or a key outside
+            [0, :data:`MAX_KEY`], before anything is written.
     """
     from offbench.envs.links.capacity import MarkovCapacity
 
+    _check_example(seconds, key)
     out = Path(out_dir)
     written = []
     for name, params in EXAMPLE_TRACES.items():
         model = MarkovCapacity(**params)  # type: ignore[arg-type]
         written.append(write_mahimahi(out / name, capacity_trace(model, key, seconds)))
     return written
+
+
+def _check_example(seconds: float, key: int) -> None:
+    if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not 0 < seconds <= MAX_EXAMPLE_SECONDS:
+        raise ValueError(
+            f"seconds must be a number in (0, {MAX_EXAMPLE_SECONDS:g}] (an example trace loops, so an hour is "
+            f"plenty), got {seconds!r}"
+        )
+    if isinstance(key, bool) or not isinstance(key, int) or not 0 <= key <= MAX_KEY:
+        raise ValueError(f"key must be an integer in [0, 2**63 - 1] (link keys are int64), got {key!r}")

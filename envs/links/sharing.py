@@ -23,7 +23,14 @@ import torch
 from offbench.envs.links.chains import two_state_chain
 from offbench.envs.links.keyed import keyed_uniform, stream_id
 
-__all__ = ["max_min_level", "max_min_shares", "CrossTraffic"]
+__all__ = ["max_min_level", "max_min_shares", "CrossTraffic", "MAX_ROBOTS", "MAX_BURST_STEPS"]
+
+#: Most robots on a shared uplink. The cross-traffic draws one number per other robot, step and
+#: episode: planning a 1,200-episode evaluation of 80 steps on the cellular preset takes 0.6 GB
+#: and 5 s more at 32 robots than at 4, 2.2 GB and 16 s at 64 (a million robots exhausts memory).
+MAX_ROBOTS = 32
+#: Longest mean active spell of another robot, steps (a billion: "always on" is ``active = 1``).
+MAX_BURST_STEPS = 1e9
 
 _STREAM_START = stream_id("sharing.on-off.start")
 _STREAM_STEP = stream_id("sharing.on-off.step")
@@ -95,12 +102,12 @@ class CrossTraffic:
         burst_steps: float = 10.0,
         demand_mbps: float | None = None,
     ) -> None:
-        if int(robots) != robots or robots < 1:
-            raise ValueError(f"shared robots must be an integer >= 1, got {robots!r}")
+        if int(robots) != robots or not 1 <= robots <= MAX_ROBOTS:
+            raise ValueError(f"shared robots must be an integer in [1, {MAX_ROBOTS}], got {robots!r}")
         if not (math.isfinite(active) and 0.0 <= active <= 1.0):
             raise ValueError(f"shared active must lie in [0, 1], got {active!r}")
-        if not (math.isfinite(burst_steps) and burst_steps >= 1.0):
-            raise ValueError(f"shared burst_steps must be a finite number >= 1, got {burst_steps!r}")
+        if not (math.isfinite(burst_steps) and 1.0 <= burst_steps <= MAX_BURST_STEPS):
+            raise ValueError(f"shared burst_steps must be a number in [1, {MAX_BURST_STEPS:g}], got {burst_steps!r}")
         if active < 1.0 and active / (1.0 - active) > burst_steps * (1 + 1e-12):
             raise ValueError(
                 f"shared burst_steps {burst_steps:g} is too short for active {active:g}: an idle source would "

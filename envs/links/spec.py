@@ -23,13 +23,22 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from offbench.envs.links.capacity import JUMPS, CapacityModel, ConstantCapacity, MarkovCapacity, TraceCapacity
+from offbench.envs.links.capacity import (
+    JUMPS,
+    MAX_MBPS,
+    MAX_SCALE,
+    MAX_SIGMA,
+    CapacityModel,
+    ConstantCapacity,
+    MarkovCapacity,
+    TraceCapacity,
+)
 from offbench.envs.links.interface import InstantLink, Link
-from offbench.envs.links.link import CongestedLink
+from offbench.envs.links.link import MAX_LATENCY_SECONDS, MAX_OVERHEAD, MAX_TIMEOUT_STEPS, CongestedLink
 from offbench.envs.links.loss import GilbertElliott
 from offbench.envs.links.mahimahi import TraceFormatError, read_mahimahi
 from offbench.envs.links.presets import PRESETS
-from offbench.envs.links.sharing import CrossTraffic
+from offbench.envs.links.sharing import MAX_BURST_STEPS, MAX_ROBOTS, CrossTraffic
 from offbench.options import Option, OptionError, validate_options
 
 __all__ = [
@@ -58,39 +67,54 @@ LOSS_NAMES = ("gilbert-elliott",)
 #: Every name :func:`make_link` accepts: the links, then the presets.
 LINK_NAMES = ("instant", *CAPACITY_NAMES, "shared", *PRESETS)
 
+# Every number has an upper limit that keeps what is derived from it representable (an arrival
+# step in int64, bytes per step in float64, memory); the limits and their reasons are those of
+# the models (link.py, capacity.py, sharing.py) and docs/network.md.
+
 #: Parameters of every congested link (all but ``instant``): how a request travels.
 REQUEST_OPTIONS: dict[str, Option] = {
-    "overhead": Option("float", default=1.23, low=1.0, doc="wire bytes per payload byte (headers, serialisation)"),
-    "compute_seconds": Option("float", default=0.02, low=0.0, doc="the cloud model's fixed compute time, s"),
-    "downlink_seconds": Option("float", default=0.01, low=0.0, doc="latency of the answer on its way back, s"),
-    "timeout_steps": Option("int", default=3, low=1, doc="steps after the send at which a lost request frees the link"),
+    "overhead": Option(
+        "float", default=1.23, low=1.0, high=MAX_OVERHEAD, doc="wire bytes per payload byte (headers, serialisation)"
+    ),
+    "compute_seconds": Option(
+        "float", default=0.02, low=0.0, high=MAX_LATENCY_SECONDS, doc="the cloud model's fixed compute time, s"
+    ),
+    "downlink_seconds": Option(
+        "float", default=0.01, low=0.0, high=MAX_LATENCY_SECONDS, doc="latency of the answer on its way back, s"
+    ),
+    "timeout_steps": Option(
+        "int", default=3, low=1, high=MAX_TIMEOUT_STEPS, doc="steps after the send at which a lost request frees the link"
+    ),
     "loss": Option("any", default=None, nullable=True, doc='loss overlay: "none", "gilbert-elliott" or a table'),
 }
 
 #: Parameters of each capacity model.
 CAPACITY_OPTIONS: dict[str, dict[str, Option]] = {
-    "constant": {"mbps": Option("float", default=20.0, low=0.0, low_open=True, doc="capacity, Mbit/s")},
+    "constant": {"mbps": Option("float", default=20.0, low=0.0, low_open=True, high=MAX_MBPS, doc="capacity, Mbit/s")},
     "markov": {
         "levels": Option(
-            "list[float]", default=(2.0, 5.0, 10.0, 20.0, 40.0), low=0.0, low_open=True, doc="bandwidth levels, Mbit/s"
+            "list[float]", default=(2.0, 5.0, 10.0, 20.0, 40.0), low=0.0, low_open=True, high=MAX_MBPS,
+            doc="bandwidth levels, Mbit/s",
         ),
         "stay": Option("float", default=0.95, low=0.0, high=1.0, doc="probability of keeping the level for a step"),
-        "sigma": Option("float", default=0.15, low=0.0, doc="lognormal noise (std of log capacity)"),
+        "sigma": Option("float", default=0.15, low=0.0, high=MAX_SIGMA, doc="lognormal noise (std of log capacity)"),
         "jump": Option("str", default="uniform", choices=JUMPS, doc="where a level change goes"),
     },
     "trace": {
         "path": Option("path", default=None, doc="a Mahimahi trace file (required)"),
-        "scale": Option("float", default=1.0, low=0.0, low_open=True, doc="multiplies every rate"),
+        "scale": Option("float", default=1.0, low=0.0, low_open=True, high=MAX_SCALE, doc="multiplies every rate"),
     },
 }
 
 #: Parameters of the ``shared`` link (besides :data:`REQUEST_OPTIONS`).
 SHARED_OPTIONS: dict[str, Option] = {
-    "robots": Option("int", default=4, low=1, doc="robots on the uplink, this one included"),
+    "robots": Option("int", default=4, low=1, high=MAX_ROBOTS, doc="robots on the uplink, this one included"),
     "active": Option("float", default=0.5, low=0.0, high=1.0, doc="share of steps another robot streams"),
-    "burst_steps": Option("float", default=10.0, low=1.0, doc="mean length of another robot's streaming spell, steps"),
+    "burst_steps": Option(
+        "float", default=10.0, low=1.0, high=MAX_BURST_STEPS, doc="mean length of another robot's streaming spell, steps"
+    ),
     "demand_mbps": Option(
-        "float", default=None, nullable=True, low=0.0, low_open=True,
+        "float", default=None, nullable=True, low=0.0, low_open=True, high=MAX_MBPS,
         doc="what a streaming robot asks for (none: greedy)",
     ),
     "uplink": Option(
