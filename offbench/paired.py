@@ -85,11 +85,12 @@ def normalized_mean(values, low, high) -> float:
 
 def _counts(indices: np.ndarray, n: int) -> np.ndarray:
     """How often each of ``n`` observations is drawn: resampled indices ``(..., n)`` -> counts ``(..., n)``."""
-    index = np.asarray(indices).astype(np.intp)
-    flat = index.reshape(-1, index.shape[-1])
-    offsets = np.arange(flat.shape[0], dtype=np.intp)[:, None] * n
-    counts = np.bincount((flat + offsets).reshape(-1), minlength=flat.shape[0] * n)
-    return counts.reshape(index.shape[:-1] + (n,)).astype(float)
+    shape = np.shape(indices)
+    flat = np.asarray(indices).reshape(-1, shape[-1]).astype(np.intp)
+    # One bincount for every resample at once: resample r's indices are shifted to r * n.
+    flat += np.arange(flat.shape[0], dtype=np.intp)[:, None] * n
+    counts = np.bincount(flat.reshape(-1), minlength=flat.shape[0] * n)
+    return counts.reshape(shape[:-1] + (n,)).astype(float)
 
 
 def normalized_mean_interval(
@@ -192,10 +193,13 @@ def episode_improvement_interval(
     x, y = _paired_returns(x, y)
     wins = _wins(x, y)
     sizes = wins.shape
+    flat = wins.reshape(sizes[0], -1)
 
     def statistic(episodes: np.ndarray, xs: np.ndarray, ys: np.ndarray, axis: int = -1) -> np.ndarray:
         ce, cx, cy = (_counts(i, n) for i, n in zip((episodes, xs, ys), sizes))
-        return np.einsum("...e,eij,...i,...j->...", ce, wins, cx, cy, optimize=True) / np.prod(sizes)
+        # Sum over the drawn episodes first (one matrix product), then over the drawn run pairs.
+        per_pair = (ce @ flat).reshape(ce.shape[:-1] + sizes[1:])
+        return (per_pair * cx[..., :, None] * cy[..., None, :]).sum(axis=(-2, -1)) / np.prod(sizes)
 
     samples = [np.arange(n, dtype=float) for n in sizes]
     return resampled_interval(samples, statistic, float(wins.mean()), reps=reps, confidence=confidence, seed=seed)

@@ -214,7 +214,7 @@ class Plots:
                     continue
                 ax.plot(mine["tau"], mine["point"], color=self.palette[algo], linewidth=1.2, label=algo)
                 ax.fill_between(mine["tau"], mine["low"], mine["high"], color=self.palette[algo], alpha=0.15, linewidth=0)
-            ax.set_title(f"{block.label}: performance profile of per-episode normalised returns (95% bands)")
+            ax.set_title(f"{block.label}: profile of per-episode normalised returns")
             ax.set_xlabel("per-episode normalised return threshold τ (not the score)")
             ax.set_ylabel("fraction of episodes above τ")
             ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), title="policy")
