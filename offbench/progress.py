@@ -136,9 +136,16 @@ class CellTimes:
                 return outside + training
         if near:
             return sum(m.seconds for m in near) / len(near)
-        kind = [m for m in self._measured if m.learns == cell.learns] or self._measured
-        if kind:
-            return cell.prior * sum(m.seconds for m in kind) / sum(m.prior for m in kind)
+        # A policy not measured yet: its first estimate, scaled by how this machine compares with
+        # the estimates. Learners' training speed measures the machine; a heuristic's first
+        # estimate can be far off for one policy (a long fit before it plays), so heuristics are
+        # scaled by the learners when any finished, else by the middle policy of those measured.
+        learners = [m for m in self._measured if m.learns]
+        if learners:
+            return cell.prior * sum(m.seconds for m in learners) / sum(m.prior for m in learners)
+        if self._measured:
+            ratios = sorted(m.seconds / m.prior for m in self._measured if m.prior > 0)
+            return cell.prior * (ratios[len(ratios) // 2] if ratios else 1.0)
         return cell.prior
 
 

@@ -87,6 +87,23 @@ def test_a_declared_speed_must_be_a_positive_number():
             AlgoEntry(id="x", description="x", build=lambda ctx: None, train=lambda *a: {}, frames_per_second=bad)
 
 
+def test_one_slow_heuristic_does_not_scale_every_other_one():
+    slow = [_checked("calibrated", s) for s in (0, 1)]
+    fixed = [_checked(algo) for algo in ("all-cloud", "stream", "periodic")]
+    ppo = [_checked("ppo", s, frames=1_000_000, time_limit=None) for s in (0, 1)]
+    times = CellTimes([*slow, *fixed, *ppo])
+    prior = times.prior(fixed[1].cell.run_id)
+    # A heuristic whose fit takes minutes: its own next cell expects as long, the others do not.
+    times.finished(slow[0].cell.run_id, 300.0, None)
+    times.finished(fixed[0].cell.run_id, 2.0, None)
+    times.finished(fixed[2].cell.run_id, 3.0, None)
+    assert times.seconds(slow[1].cell.run_id) == pytest.approx(300.0)
+    assert times.seconds(fixed[1].cell.run_id) < 3 * prior
+    # Once a learner finished, its measured speed against its estimate scales the unmeasured ones.
+    times.finished(ppo[0].cell.run_id, 2 * times.prior(ppo[0].cell.run_id), None)
+    assert times.seconds(fixed[1].cell.run_id) == pytest.approx(2 * prior)
+
+
 def test_time_left_lays_the_cells_on_the_workers():
     assert time_left([10.0], [20.0, 5.0, 5.0], workers=2) == pytest.approx(20.0)
     assert time_left([10.0], [20.0, 5.0, 5.0], workers=1) == pytest.approx(40.0)
