@@ -87,6 +87,21 @@ class Dimension:
             return (int(self.low), int(self.high))
         return (float(self.low), float(self.high))
 
+    def encode(self, value: Any) -> Any:
+        """The parameter an Optuna trial would sample for ``value`` (to enqueue it), or None when
+        the value lies outside this dimension."""
+        value = tuple(value) if isinstance(value, list) else value
+        if self.choices:
+            if value not in self.choices:
+                return None
+            scalar = all(isinstance(c, (bool, int, float, str)) for c in self.choices)
+            return value if scalar else repr(list(value)) if isinstance(value, tuple) else repr(value)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not self.low <= value <= self.high:
+            return None
+        if self.integer:
+            return int(value) if float(value).is_integer() else None
+        return float(value)
+
     def suggest(self, trial: Any, name: str) -> Any:
         """A value sampled by an Optuna trial (``trial.suggest_*``)."""
         if self.choices:

@@ -25,10 +25,11 @@ def docs_line(result: StudyResult, command: str) -> str:
     """The row of docs/algorithms.md's table of per-env overrides that names this study."""
     spec, best, counts = result.spec, result.best or {}, result.counts
     budget = f"{spec.frames:,} frames ({spec.budget})" if spec.frames is not None else "no training"
+    current = f", current settings {result.current['value']:.3f}" if result.current is not None else ""
     return (f"| {spec.algo} | {spec.env_id} | {settings_text(override_values(result))} | `{command}` | "
             f"{sum(counts.values())} ({counts['complete']} complete, {counts['pruned']} pruned, "
             f"{counts['infeasible']} infeasible) | "
-            f"{best.get('value', float('nan')):.3f} (val {spec.val.label}, {budget}, seed {spec.seed}) |")
+            f"{best.get('value', float('nan')):.3f}{current} (val {spec.val.label}, {budget}, seed {spec.seed}) |")
 
 
 def override_text(result: StudyResult, command: str) -> str:
@@ -42,6 +43,10 @@ def override_text(result: StudyResult, command: str) -> str:
         f"{spec.env_id}: protocol {spec.val.label}, {budget}, seed {spec.seed}.",
         f"# Command: {command}",
     ]
+    if result.current is not None:
+        same = result.current["number"] == best["number"]
+        lines.append(f"# The current settings (trial {result.current['number']}) scored {result.current['value']:.4f}"
+                     + (": the study keeps them." if same else "."))
     if spec.env_options:
         lines.append(f"# Env options {canonical_json(spec.env_options)}: the configs key overrides by env id only.")
     if spec.budget is not None:
@@ -154,5 +159,7 @@ def _cmd_tune(args: Any) -> int:
     path = atomic_write_text(result.path.with_suffix(".toml"), text)
     print(f"best: trial {result.best['number']}, val return {result.best['value']:.4f}: "
           f"{settings_text(result.best['settings'])}")
+    if result.current is not None:
+        print(f"the current settings: trial {result.current['number']}, val return {result.current['value']:.4f}")
     print(f"wrote {path}:\n{text}", end="")
     return 0

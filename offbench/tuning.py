@@ -353,6 +353,8 @@ class StudyResult:
         best: ``{"number", "value", "settings"}`` of the best complete trial, or None.
         ran: trials run in this session.
         resumed: trials the study had before this session.
+        current: ``{"number", "value", "settings"}`` of the trial of the current settings (the
+            first of a study, when they lie inside its space), or None.
     """
 
     spec: StudySpec
@@ -361,6 +363,7 @@ class StudyResult:
     best: dict[str, Any] | None
     ran: int
     resumed: int
+    current: dict[str, Any] | None = None
 
 
 def run_study(spec: StudySpec, *, trials: int, study_dir: str | Path, timeout: float | None = None,
@@ -402,6 +405,9 @@ def run_study(spec: StudySpec, *, trials: int, study_dir: str | Path, timeout: f
     if resumed == 0 and "settings" not in study.user_attrs:
         for key, value in (("settings", settings), ("code", code), ("command", command)):
             study.set_user_attr(key, value)
+        current = _current_params(spec)
+        if current is not None:  # the first trial plays the current settings, to compare with them
+            study.enqueue_trial(current, user_attrs={"current": True})
     todo = max(0, trials - resumed)
 
     def done(study: Any, trial: Any) -> None:
@@ -419,11 +425,21 @@ def run_study(spec: StudySpec, *, trials: int, study_dir: str | Path, timeout: f
         if state:
             counts["infeasible" if "infeasible" in t.user_attrs else state] += 1
     complete = [t for t in finished if t.state == optuna.trial.TrialState.COMPLETE]
-    best = None
+    best = current = None
     if complete:
         top = max(complete, key=lambda t: (t.value, -t.number))
         best = {"number": top.number, "value": float(top.value), "settings": dict(top.user_attrs["settings"])}
-    return StudyResult(spec, path, counts, best, len(finished) - resumed, resumed)
+    for t in complete:
+        if t.user_attrs.get("current"):
+            current = {"number": t.number, "value": float(t.value), "settings": dict(t.user_attrs["settings"])}
+    return StudyResult(spec, path, counts, best, len(finished) - resumed, resumed, current)
+
+
+def _current_params(spec: StudySpec) -> dict[str, Any] | None:
+    """The searched settings' current values (the policy's resolved config) as trial parameters,
+    or None when one of them lies outside the space (or has no value, as a swept threshold)."""
+    params = {name: dim.encode(spec.base_config.get(name)) for name, dim in spec.space.dimensions.items()}
+    return None if any(value is None for value in params.values()) else params
 
 
 def _finished(study: Any, optuna: Any) -> list[Any]:
@@ -437,6 +453,7 @@ def _trial_line(study: Any, trial: Any, optuna: Any, total: int) -> str:
     head = f"trial {trial.number} ({len(_finished(study, optuna))}/{total}, {seconds:.0f} s): "
     if trial.state == optuna.trial.TrialState.COMPLETE:
         best = " (best so far)" if study.best_trial.number == trial.number else ""
+        best += " (the current settings)" if trial.user_attrs.get("current") else ""
         return f"{head}val return {trial.value:.3f}{best}: {settings}"
     if "infeasible" in trial.user_attrs:
         return f"{head}infeasible ({trial.user_attrs['infeasible']}): {settings}"

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from offbench.algorithms.spaces import Dimension, SearchSpace, integers, log_uniform, one_of, search_space_of
+from offbench.algorithms.spaces import Dimension, SearchSpace, integers, log_uniform, one_of, search_space_of, uniform
 from offbench.cli import main
 from offbench.registry import algo_registry, env_registry
 
@@ -39,6 +39,11 @@ def _study(study_dir: Path) -> tuple[Path, object]:
     storage = f"sqlite:///{path}"
     (name,) = optuna.study.get_all_study_names(storage)
     return path, optuna.load_study(study_name=name, storage=storage)
+
+
+def toml_text(study_dir: Path) -> str:
+    (path,) = study_dir.glob("*.toml")
+    return path.read_text()
 
 
 @pytest.fixture
@@ -99,6 +104,11 @@ def test_dimensions_from_values_and_their_samples():
         assert 1e-4 <= lr <= 3e-3 and float(f"{lr:.3g}") == lr  # rounded: the written value is the one played
         assert hidden in ((64, 64), (128, 128))
     assert SearchSpace(lr=log_uniform(1e-4, 1e-3)).replace(epochs=one_of(4)).without("lr").dimensions == {"epochs": one_of(4)}
+    # What a study enqueues to play the current settings first: None for a value outside the space.
+    assert log_uniform(1e-4, 3e-3).encode(1e-3) == 1e-3 and log_uniform(1e-4, 3e-3).encode(0.01) is None
+    assert one_of(16, 32).encode(32) == 32 and one_of(16, 32).encode(8) is None
+    assert one_of([64, 64], [128, 128]).encode([64, 64]) == "[64, 64]"
+    assert integers(1, 12).encode(3) == 3 and uniform(0.0, 1.0).encode(None) is None
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -182,6 +192,11 @@ def test_a_learner_study_trains_reports_and_writes_a_loadable_override(tmp_path,
     assert code == 0, err
     _, study = _study(study_dir)
     assert [t.state for t in study.trials] == [optuna.trial.TrialState.COMPLETE] * 2
+    # The first trial plays the current settings (the config file's), so the study compares with them.
+    assert study.trials[0].user_attrs["current"] is True
+    assert study.trials[0].user_attrs["settings"] == {"lr": 0.001, "entropy_coeff": 0.01, "rollout": 32,
+                                                      "epochs": 8, "minibatches": 8}
+    assert "the current settings: trial 0" in out and "current settings" in toml_text(study_dir)
     for trial in study.trials:
         assert list(trial.intermediate_values) == [1]  # one report, at half the budget
         assert trial.user_attrs["train"]["frames"] >= 3072 // 2
