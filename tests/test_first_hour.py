@@ -358,17 +358,18 @@ def _section(text: str, title: str) -> str:
 def test_reports_readme_gives_the_figures_of_the_committed_reports():
     section = _section((ROOT / "reports" / "README.md").read_text(encoding="utf-8"), "The copies committed now")
     flat = " ".join(section.split())
-    policies = int(re.search(r"all (\d+) (?:registered policies|policies registered when they were made)", flat)[1])
-    runs, episodes = re.search(r"(\d+) runs, ([\d,]+) episodes each", flat).groups()
-    # Policies registered after the reports were made are named; every other one is in them.
-    since = re.search(r"every registered policy but ([a-z0-9, -]+?), added since", flat)
-    later = set(since[1].replace(" and ", ", ").split(", ")) if since else set()
-    assert later <= set(algo_registry.ids())
-    assert policies == len(algo_registry.ids()) - len(later)
     for name in ("default", "full"):
+        bullet = re.search(rf"- `reports/{name}/`: (.*?)(?= - `reports/| tests/test_first_hour\.py|$)", flat)[1]
+        policies = int(re.search(r"(\d+) (?:registered )?policies", bullet)[1])
+        runs, episodes = re.search(r"(\d+) runs, ([\d,]+) episodes", bullet).groups()
+        # "all N registered policies", or N with the policies registered since named.
+        since = re.search(r"every registered policy but ([a-z0-9, -]+?), added since", bullet)
+        later = set(since[1].replace(" and ", ", ").split(", ")) if since else set()
+        assert since or f"all {policies} registered policies" in bullet, name
+        assert later <= set(algo_registry.ids())
+        assert policies == len(algo_registry.ids()) - len(later), name
         held = _leaderboard_figures(ROOT / "reports" / name)
         assert (held["policies"], held["runs"], held["episodes"]) == (policies, int(runs), int(episodes.replace(",", ""))), name
-        bullet = re.search(rf"- `reports/{name}/`: (.*?)(?= - `reports/| tests/test_first_hour\.py|$)", flat)[1]
         stated = {algo: int(value.replace(",", "")) for algo, value in re.findall(r"([a-z][a-z0-9-]*) (\d{1,3}(?:,\d{3})+)", bullet)
                   if algo in algo_registry.ids()}
         assert all(len(values) == 1 for values in held["frames"].values()), (name, held["frames"])  # the same on both envs
