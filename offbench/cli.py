@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import difflib
 import os
 import signal
 import sys
@@ -91,6 +90,9 @@ def _grid_arguments(args: argparse.Namespace) -> dict[str, Any]:
         seeds = _parse_list(args.seeds, int, "--seeds")
         if any(s < 0 for s in seeds):
             raise BadInput("--seeds must be non-negative")
+        # Seeds are unsigned 64-bit integers (torch's generators take no more), as in offbench.run.
+        if any(s >= 2**64 for s in seeds):
+            raise BadInput(f"--seeds must be integers in [0, 2**64), got {max(seeds)}")
         kwargs["seeds"] = seeds
     if args.out is not None:
         if not args.out.strip():
@@ -311,70 +313,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------- list
-def _describe_option(option: Any) -> str:
-    """``float in (0, 1], default 0.5: what it is`` for one declared option."""
-    rule = option.kind
-    if option.choices:
-        rule += " (" + " | ".join(str(c) for c in option.choices) + ")"
-    elif option.low is not None or option.high is not None:
-        low = "-inf" if option.low is None else f"{option.low:g}"
-        high = "inf" if option.high is None else f"{option.high:g}"
-        rule += f" in {'(' if option.low_open else '['}{low}, {high}{')' if option.high_open else ']'}"
-    text = f"{rule}, default {option.default!r}"
-    return f"{text}: {option.doc}" if option.doc else text
-
-
-def _list_options(ids: list[str]) -> int:
-    from offbench.registry import RESERVED_ENV_OPTIONS, algo_registry, env_registry
-
-    known = env_registry.ids() + algo_registry.ids()
-    for name in ids:
-        if name not in known and name not in env_registry.broken() and name not in algo_registry.broken():
-            close = difflib.get_close_matches(name, known, n=3, cutoff=0.6)
-            hint = f"; did you mean {', '.join(close)}?" if close else ""
-            raise BadInput(f"no env or algorithm {name!r}{hint} (see offbench list)")
-    for name in ids:
-        registry = env_registry if name in env_registry.ids() or name in env_registry.broken() else algo_registry
-        entry = registry.get(name)  # a broken id raises its one-line reason
-        kind = "env" if registry is env_registry else "algorithm"
-        print(f"{entry.id} ({kind}, from {registry.source(entry.id)}): {entry.description}")
-        schema = entry.option_schema()
-        if schema is None:
-            print("  options: not declared (its make(**options) checks them when the env is built)")
-        elif not schema:
-            print("  options: none")
-        else:
-            flag = "--env-opt KEY=VALUE" if kind == "env" else f"--algo-opt {entry.id}.KEY=VALUE"
-            print(f"  options ({flag}):")
-            for key, option in sorted(schema.items()):
-                if kind == "env" and key in RESERVED_ENV_OPTIONS:
-                    continue  # set by offbench itself (num_envs, seed, split, privileged)
-                print(f"    {key:<22} {_describe_option(option)}")
-    return 0
-
-
 def _cmd_list(args: argparse.Namespace) -> int:
-    from offbench.registry import algo_registry, env_registry
+    from offbench.listing import list_command
 
-    if args.ids:
-        return _list_options(args.ids)
-    for title, registry in (("envs", env_registry), ("algorithms", algo_registry)):
-        print(f"{title}:")
-        for entry in registry.entries():
-            tags = []
-            if title == "algorithms":
-                tags = [t for t, on in (("learns", entry.learns), ("stochastic", entry.stochastic),
-                                        ("privileged", entry.privileged)) if on]
-            source = registry.source(entry.id)
-            if not source.builtin:
-                tags.append(f"from {source}")
-            suffix = f"  [{', '.join(tags)}]" if tags else ""
-            print(f"  {entry.id:<20} {entry.description}{suffix}")
-        for name, reason in sorted(registry.broken().items()):
-            print(f"  {name:<20} BROKEN: {reason}")
-        for line in registry.refused():
-            print(f"  (refused) {line}")
-    return 0
+    return list_command(args.ids)
 
 
 # -------------------------------------------------------------------------- traces
@@ -434,27 +376,12 @@ def _cmd_report(args: argparse.Namespace) -> int:
     command += ["--seed", str(args.seed)] if args.seed else []
     out = write_report(args.results_dir, args.out, seed=args.seed, command=shlex.join(command))
     print(f"wrote the report of {args.results_dir} to {out}/ (leaderboard.md, index.html, README.md, PNG figures)")
-    drift = _recorded_drift(args.results_dir)
+    from offbench.published import results_drift
+
+    drift = results_drift(args.results_dir)
     if drift:
         print(drift)
     return 0
-
-
-def _recorded_drift(results_dir: str) -> str | None:
-    """The one line saying which recorded library versions of a results directory's runs differ
-    from the published leaderboards' (None when they agree or nothing is recorded)."""
-    import json
-
-    from offbench.published import version_drift
-    from offbench.schema import RUN_FILE
-
-    recorded = []
-    for path in sorted(Path(results_dir).glob(f"*/{RUN_FILE}")):
-        try:
-            recorded.append(json.loads(path.read_text()).get("versions") or {})
-        except (OSError, ValueError, AttributeError):
-            continue  # load_results has already said what it left out
-    return version_drift(recorded, "these results") if recorded else None
 
 
 # ---------------------------------------------------------------------------- main

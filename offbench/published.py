@@ -12,9 +12,10 @@ the two agree and that both committed leaderboards were made with these versions
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
+from pathlib import Path
 from typing import Any
 
-__all__ = ["PUBLISHED_VERSIONS", "CONSTRAINTS_FILE", "public_version", "version_drift"]
+__all__ = ["PUBLISHED_VERSIONS", "CONSTRAINTS_FILE", "public_version", "version_drift", "results_drift"]
 
 #: The versions run.json records for every run of reports/default and reports/full (python: its
 #: major.minor is compared, as patch releases do not change offbench's numbers).
@@ -63,3 +64,20 @@ def version_drift(recorded: Mapping[str, Any] | Iterable[Mapping[str, Any]], wha
     return (f"note: {what} used other library versions than the published leaderboards in reports/: "
             f"{', '.join(differ)}; learners' rows may differ from them (install with "
             f"`pip install -e . -c {CONSTRAINTS_FILE}` to reproduce them)")
+
+
+def results_drift(results_dir: str | Path) -> str | None:
+    """:func:`version_drift` of the versions every run of a results directory recorded in its
+    run.json (None when they agree or none is recorded; unreadable runs are left to
+    :func:`offbench.results.load_results` to report)."""
+    import json
+
+    from offbench.schema import RUN_FILE
+
+    recorded = []
+    for path in sorted(Path(results_dir).glob(f"*/{RUN_FILE}")):
+        try:
+            recorded.append(json.loads(path.read_text()).get("versions") or {})
+        except (OSError, ValueError, AttributeError):
+            continue
+    return version_drift(recorded, "these results") if recorded else None

@@ -68,13 +68,13 @@ def test_one_line_names_each_library_that_differs_and_the_command_that_reproduce
 def test_the_report_and_the_cli_say_so(tmp_path):
     import json
 
-    from offbench import cli
+    from offbench.published import results_drift
     from offbench.schema import RUN_FILE
 
     run = tmp_path / "Faces-v0__x__seed0"
     run.mkdir()
     (run / RUN_FILE).write_text(json.dumps({"versions": dict(PUBLISHED_VERSIONS, pandas="9.0.0")}))
-    line = cli._recorded_drift(str(tmp_path))
+    line = results_drift(str(tmp_path))
     assert line is not None and "pandas 9.0.0 (published: 3.1.2)" in line
     (run / RUN_FILE).write_text(json.dumps({"versions": PUBLISHED_VERSIONS}))
-    assert cli._recorded_drift(str(tmp_path)) is None
+    assert results_drift(str(tmp_path)) is None
