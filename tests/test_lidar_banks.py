@@ -18,7 +18,13 @@ from offbench.envs.lidar.banks import BANK_FEATURES, LidarDataConfig, build_lida
 from offbench.envs.lidar.features import FeatureSpec, range_image_to_points
 from offbench.envs.lidar.render import scan_drive
 from offbench.envs.lidar.scanner import ScannerSpec
-from offbench.envs.lidar.scans import ScanTableError, class_shares, read_scan_table, validate_scan_table
+from offbench.envs.lidar.scans import (
+    ScanTableError,
+    class_shares,
+    read_scan_table,
+    scan_table_from_point_clouds,
+    validate_scan_table,
+)
 from offbench.envs.lidar.world import CLASS_NAMES, WorldConfig, simulate_drive
 
 #: A few short drives: enough for every split, built in seconds.
@@ -201,6 +207,8 @@ def test_bad_configs_and_sources_are_refused(tmp_path):
         LidarDataConfig(drive_steps=10, horizon=20)
     with pytest.raises(ValueError, match="unknown split"):
         LidarDataConfig(drives={"holdout": 1})
+    with pytest.raises(ValueError, match="ask for 40,000,000,000 simulated scans, more than 1,000,000"):
+        LidarDataConfig(drive_steps=10**9)
     with pytest.raises(ValueError, match="scans not found"):
         build_lidar_banks(TINY, scans=tmp_path / "nothing.parquet")
     with pytest.raises(ScanTableError, match="labels.csv"):
@@ -217,3 +225,75 @@ def test_default_streets_are_balanced():
     shares = class_shares(labels)
     assert max(shares.values()) <= 0.6
     assert sum(share >= 0.05 for share in shares.values()) >= 3
+
+
+# ------------------------------------------------------------- a directory of point clouds
+def _cloud_dir(root, rows, *, points=None):
+    """``labels.csv`` with ``rows`` (lines after the header) and a small valid cloud per ``.npy`` named."""
+    root.mkdir(parents=True, exist_ok=True)
+    cloud = np.array([[5.0, 0.0, 0.0, 80.0], [0.0, 8.0, -1.0, 200.0], [12.0, 3.0, 0.5, 0.0]], np.float32)
+    for line in rows:
+        name = line.rsplit(",", 1)[-1]
+        if name.endswith(".npy") and name != "nope.npy":
+            np.save(root / name, cloud if points is None else points)
+    (root / "labels.csv").write_text("\n".join(["drive,t,split,label,speed,file", *rows]) + "\n")
+    return root
+
+
+@pytest.mark.parametrize(
+    "rows, message",
+    [
+        (["0,0,test,0,1.0,a.npy", "0,x,test,0,1.0,b.npy"], r"line 3: column 't' must be an integer >= 0, got 'x'"),
+        (["0,0,test,0,1.0,a.npy", "0,1,test,0,-3,b.npy"], r"line 3: column 'speed' must be a number of m/s >= 0"),
+        (["0,0,test,0,1.0,a.npy", "0,1,test,0,,b.npy"], r"line 3: column 'speed'"),
+        (["0,0,test,0,1.0,a.npy", "0,1,holdout,0,1.0,b.npy"], r"line 3: column 'split' must be one of fit, train"),
+        (["0,0,test,0,1.0,a.npy", "0,1,test,5,1.0,b.npy"], r"line 3: column 'label' must be a class 0\.\.3 or its name"),
+        (["0,0,test,none,1.0,a.npy", "0,1,test,tree,1.0,b.npy"], r"line 3: column 'label' .* got 'tree'"),
+        (["0,0,test,0,1.0,a.npy", "0,0,test,0,1.0,b.npy"], r"lines 2 and 3: drive 0, t 0 listed twice"),
+        (["0,0,test,0,1.0,a.npy", "0,2,test,0,1.0,b.npy"], r"drive 0 must have the steps t = 0, 1, \.\.\. without gaps"),
+        (["0,0,test,0,1.0,a.npy", "0,1,val,0,1.0,b.npy"], r"drive 0 has rows in several splits"),
+        (["0,0,test,0,1.0,a.npy", "0,1,test,0,1.0,nope.npy"], r"line 3: point cloud 'nope.npy' not found"),
+        (["99999999999999999999,0,test,0,1.0,a.npy"], r"line 2: column 'drive' must be an integer"),
+        ([], r"has a header but no rows"),
+    ],
+)
+def test_labels_csv_is_checked_whole_naming_the_line(tmp_path, rows, message):
+    directory = _cloud_dir(tmp_path / "scans", rows)
+    # A cloud that cannot be read: were clouds read before the labels were checked, it would speak first.
+    (directory / "a.npy").write_bytes(b"not an array")
+    with pytest.raises(ScanTableError, match=message) as info:
+        scan_table_from_point_clouds(directory)
+    assert "labels.csv" in str(info.value) and "\n" not in str(info.value)
+
+
+def test_labels_csv_that_is_empty_or_missing_names_its_path(tmp_path):
+    (tmp_path / "labels.csv").write_text("")
+    with pytest.raises(ScanTableError, match=r"labels\.csv is empty: it needs the header drive,t,split"):
+        scan_table_from_point_clouds(tmp_path)
+    (tmp_path / "labels.csv").write_text("drive,t,split,label\n0,0,test,0\n")
+    with pytest.raises(ScanTableError, match=r"missing column\(s\) speed, file"):
+        scan_table_from_point_clouds(tmp_path)
+
+
+def test_labels_may_mix_class_ids_and_names(tmp_path):
+    rows = ["0,0,test,0,1.0,a.npy", "0,1,test,static,1.5,b.npy", "0,2,test,2,0.5,c.npy", "", "0,3,test,vehicle,0,d.npy"]
+    table = scan_table_from_point_clouds(_cloud_dir(tmp_path, rows))
+    assert table["label"].tolist() == [0, 1, 2, 3] and table["speed"].tolist() == [1.0, 1.5, 0.5, 0.0]
+    assert table["payload_bytes"].tolist() == [3 * 16] * 4
+
+
+@pytest.mark.parametrize(
+    "points, message",
+    [
+        (np.array([[5.0, 0.0, 0.0, 1e6]], np.float32), r"intensity \(column 4\) must lie in \[0, 255\], got values from"),
+        (np.array([[5.0, 0.0, 0.0, -1.0]], np.float32), r"intensity \(column 4\) must lie in \[0, 255\]"),
+        (np.array([[5000.0, 20000.0, 0.0]], np.float32), r"20000 m from the sensor, beyond 10000 m \(coordinates are metres\)"),
+        (np.zeros((4, 5), np.float32), r"must be \[P, 3\] or \[P, 4\]"),
+        (np.array([[1.0, np.inf, 0.0]], np.float32), "NaN or infinite"),
+        (np.array(["a", "b"]), "a point cloud must be a real-valued array"),
+    ],
+)
+def test_point_clouds_outside_the_documented_format_are_refused_naming_the_file(tmp_path, points, message):
+    with pytest.raises(ScanTableError, match=message) as info:
+        scan_table_from_point_clouds(_cloud_dir(tmp_path, ["0,0,test,0,1.0,a.npy"], points=points))
+    assert str(tmp_path / "a.npy") in str(info.value)

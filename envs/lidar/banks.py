@@ -57,6 +57,7 @@ __all__ = [
     "build_scan_table",
     "banks_from_scan_table",
     "build_lidar_banks",
+    "MAX_SIMULATED_SCANS",
 ]
 
 #: Name and version of this generator, recorded in every bank's provenance and cache key; bump
@@ -79,6 +80,13 @@ _PARALLEL_SCANS = 2000
 
 def _default_workers(scans: int) -> int:
     return max(1, min(2, os.cpu_count() or 1)) if scans >= _PARALLEL_SCANS else 1
+
+
+#: Most scans a simulated scan table may hold (drives of every split times ``drive_steps``):
+#: about 57 times the default's 17,600. Each scan is a row of about 1 KB and some 5 ms of ray
+#: casting, so this is 1 GB and 1.5 hours on two cores; a larger request (``drive_steps=10**9``)
+#: would run for days, then exhaust memory.
+MAX_SIMULATED_SCANS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -119,6 +127,12 @@ class LidarDataConfig:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if self.drive_steps < self.horizon:
             raise ValueError(f"drive_steps ({self.drive_steps}) must be >= horizon ({self.horizon})")
+        scans = self.drive_steps * sum(count for _, count in self.drives)
+        if scans > MAX_SIMULATED_SCANS:
+            raise ValueError(
+                f"drives x drive_steps ask for {scans:,} simulated scans, more than {MAX_SIMULATED_SCANS:,} "
+                "(about 1 KB of scan table each and 5 ms of ray casting: 1 GB and 1.5 hours on two cores)"
+            )
 
     def drive_set(self) -> DriveSet:
         """The simulated drives."""

@@ -23,7 +23,9 @@ format can be read with :func:`read_scan_table`.
 
 from __future__ import annotations
 
+import math
 import multiprocessing
+import re
 from collections.abc import Mapping
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -46,6 +48,7 @@ from offbench.envs.lidar.features import (
 from offbench.envs.lidar.render import scan_drive
 from offbench.envs.lidar.scanner import ScannerSpec
 from offbench.envs.lidar.world import CLASS_NAMES, WorldConfig, simulate_drive
+from offbench.errors import first_line
 from offbench.threads import torch_threads
 
 __all__ = [
@@ -56,6 +59,11 @@ __all__ = [
     "simulate_scan_table",
     "simulate_drive_scans",
     "scan_table_from_point_clouds",
+    "read_scan_labels",
+    "load_point_cloud",
+    "LABELS_COLUMNS",
+    "INTENSITY_RANGE",
+    "MAX_POINT_METRES",
     "read_scan_table",
     "validate_scan_table",
     "feature_columns",
@@ -273,6 +281,145 @@ def read_scan_table(path: str | Path, fs: FeatureSpec | None = None) -> pd.DataF
     return validate_scan_table(frame, fs or FeatureSpec(), source=str(path))
 
 
+#: Columns of a point-cloud directory's ``labels.csv``, one row per scan.
+LABELS_COLUMNS = ("drive", "t", "split", "label", "speed", "file")
+#: Intensity of a recorded point: a VLP-16 reports 0-255 (as the simulated scanner does).
+INTENSITY_RANGE = (0.0, 255.0)
+#: Farthest coordinate of a recorded point, metres. A VLP-16 sees 100 m; a point 10 km away is a
+#: unit error (millimetres for metres), and squared ranges of points beyond 1.8e19 m overflow the
+#: float32 the features are computed in.
+MAX_POINT_METRES = 10_000.0
+_INT64 = (-(2**63), 2**63 - 1)
+_INTEGER = re.compile(r"[+-]?[0-9]+")
+
+
+def _bad_row(path: Path, line: int, column: str, rule: str, value: str) -> ScanTableError:
+    return ScanTableError(f"{path}, line {line}: column {column!r} must be {rule}, got {value[:40]!r}")
+
+
+def _parse_labels_row(path: Path, line: int, row: Mapping[str, str]) -> tuple[int, int, str, int, float, str]:
+    """One row of labels.csv, checked: ``(drive, t, split, label, speed, file)``."""
+    values = []
+    for column in ("drive", "t"):
+        text = row[column].strip()
+        value = int(text) if _INTEGER.fullmatch(text) else None
+        low = 0 if column == "t" else _INT64[0]
+        if value is None or not low <= value <= _INT64[1]:
+            raise _bad_row(path, line, column, "an integer" + (" >= 0" if column == "t" else ""), row[column])
+        values.append(value)
+    split = row["split"].strip()
+    if split not in DATA_SPLITS:
+        raise _bad_row(path, line, "split", f"one of {', '.join(DATA_SPLITS)}", row["split"])
+    label_text = row["label"].strip()
+    if label_text in CLASS_NAMES:
+        label = CLASS_NAMES.index(label_text)
+    elif label_text.isascii() and label_text.isdigit() and int(label_text) < len(CLASS_NAMES):
+        label = int(label_text)
+    else:
+        rule = f"a class 0..{len(CLASS_NAMES) - 1} or its name ({', '.join(CLASS_NAMES)})"
+        raise _bad_row(path, line, "label", rule, row["label"])
+    try:
+        speed = float(row["speed"])
+    except ValueError:
+        speed = math.nan
+    if not (math.isfinite(speed) and speed >= 0):
+        raise _bad_row(path, line, "speed", "a number of m/s >= 0", row["speed"])
+    file = row["file"].strip()
+    if not file:
+        raise _bad_row(path, line, "file", "the .npy file of the scan", row["file"])
+    return values[0], values[1], split, label, speed, file
+
+
+def read_scan_labels(directory: str | Path) -> pd.DataFrame:
+    """The ``labels.csv`` of a point-cloud directory, checked whole before any cloud is read.
+
+    Every row is checked (the message names the file, the line and the column), then the table:
+    each ``(drive, t)`` once, each drive's steps ``0, 1, ...`` without gaps and in one split,
+    every point-cloud file present.
+
+    Returns:
+        One row per scan, columns :data:`LABELS_COLUMNS` (``label`` as a class id), sorted by
+        ``(drive, t)``.
+
+    Raises:
+        ScanTableError: naming the file, and the line where one is to blame.
+    """
+    directory = Path(directory)
+    path = directory / "labels.csv"
+    if not path.is_file():
+        raise ScanTableError(f"{directory}: no labels.csv (one row per scan: {', '.join(LABELS_COLUMNS)})")
+    try:
+        raw = pd.read_csv(path, dtype=str, keep_default_na=False, skip_blank_lines=False)
+    except pd.errors.EmptyDataError:
+        raise ScanTableError(f"{path} is empty: it needs the header {','.join(LABELS_COLUMNS)} and one row per scan") from None
+    except (pd.errors.ParserError, UnicodeDecodeError, OSError) as exc:
+        raise ScanTableError(f"{path} is not a readable CSV file: {first_line(exc)}") from None
+    missing = [c for c in LABELS_COLUMNS if c not in raw.columns]
+    if missing:
+        raise ScanTableError(f"{path}: missing column(s) {', '.join(missing)} (needs {', '.join(LABELS_COLUMNS)})")
+    # Line numbers: the header is line 1 and blank lines are kept as empty rows, then skipped.
+    rows, kept = [], []
+    for index, row in enumerate(raw[list(LABELS_COLUMNS)].to_dict("records")):
+        if all(not str(v).strip() for v in row.values()):
+            continue
+        rows.append((index + 2, *_parse_labels_row(path, index + 2, row)))
+        kept.append(index)
+    if not rows:
+        raise ScanTableError(f"{path} has a header but no rows (one row per scan)")
+    table = pd.DataFrame(rows, columns=["line", *LABELS_COLUMNS])
+    # The speeds as pandas reads numbers (what the scan table always held), now that each parses.
+    speeds = pd.read_csv(path, usecols=["speed"], dtype={"speed": np.float64}, skip_blank_lines=False)["speed"]
+    table["speed"] = speeds.to_numpy()[kept]
+    table = table.sort_values(["drive", "t"], kind="stable").reset_index(drop=True)
+    twice = table.duplicated(["drive", "t"], keep=False)
+    if twice.any():
+        first, second = table.loc[twice, "line"].iloc[:2]
+        drive, t = table.loc[twice, ["drive", "t"]].iloc[0]
+        raise ScanTableError(f"{path}, lines {first} and {second}: drive {drive}, t {t} listed twice")
+    for drive, group in table.groupby("drive", sort=True):
+        if group["split"].nunique() > 1:
+            raise ScanTableError(f"{path}: drive {drive} has rows in several splits ({', '.join(sorted(set(group['split'])))})")
+        steps = group["t"].to_numpy()
+        if not (steps == np.arange(len(steps))).all():
+            gap = int(np.flatnonzero(steps != np.arange(len(steps)))[0])
+            raise ScanTableError(f"{path}: drive {drive} must have the steps t = 0, 1, ... without gaps; "
+                                 f"t = {gap} is missing")
+    for line, name in zip(table["line"], table["file"]):
+        if not (directory / name).is_file():
+            raise ScanTableError(f"{path}, line {line}: point cloud {name!r} not found in {directory}")
+    return table.drop(columns="line")
+
+
+def load_point_cloud(file: Path, scanner: ScannerSpec) -> tuple[torch.Tensor, torch.Tensor]:
+    """One recorded scan's range image, refusing a cloud outside the documented format.
+
+    Raises:
+        ScanTableError: naming the file: not a numeric ``[P, 3]`` or ``[P, 4]`` array, values that
+            are not finite, a coordinate beyond :data:`MAX_POINT_METRES` or an intensity outside
+            :data:`INTENSITY_RANGE`.
+    """
+    try:
+        points = np.load(file, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise ScanTableError(f"{file}: not a readable .npy array ({first_line(exc, 'unreadable')})") from None
+    if not (isinstance(points, np.ndarray) and np.issubdtype(points.dtype, np.number)) or points.dtype.kind == "c":
+        raise ScanTableError(f"{file}: a point cloud must be a real-valued array, got {getattr(points, 'dtype', type(points))}")
+    try:
+        cloud = torch.from_numpy(np.asarray(points, np.float32))
+        if cloud.ndim == 2 and cloud.shape[1] in (3, 4) and bool(torch.isfinite(cloud).all()):
+            far = float(cloud[:, :3].abs().max()) if len(cloud) else 0.0
+            if far > MAX_POINT_METRES:
+                raise ValueError(f"a coordinate is {far:g} m from the sensor, beyond {MAX_POINT_METRES:g} m "
+                                 "(coordinates are metres)")
+            if cloud.shape[1] == 4 and len(cloud):
+                low, high = float(cloud[:, 3].min()), float(cloud[:, 3].max())
+                if low < INTENSITY_RANGE[0] or high > INTENSITY_RANGE[1]:
+                    raise ValueError(f"intensity (column 4) must lie in [0, 255], got values from {low:g} to {high:g}")
+        return points_to_range_image(scanner, cloud)
+    except ValueError as exc:
+        raise ScanTableError(f"{file}: {exc}") from None
+
+
 def scan_table_from_point_clouds(
     directory: str | Path,
     scanner: ScannerSpec | None = None,
@@ -282,46 +429,27 @@ def scan_table_from_point_clouds(
 
     The directory holds ``labels.csv`` with one row per scan: ``drive`` (integer), ``t``
     (integer, consecutive within a drive), ``split`` (``fit``, ``train``, ``val`` or ``test``),
-    ``label`` (``0..3`` or a class name), ``speed`` (m/s) and ``file`` (the ``.npy`` file of the
-    scan, relative to the directory). Each ``.npy`` file holds a ``[P, 4]`` (or ``[P, 3]``) array:
-    sensor-frame x (ahead), y (left), z (up from the optical centre) in metres and intensity in
-    [0, 255]. ``scanner.mount_height`` must be the height of the optical centre above the ground.
+    ``label`` (``0..3`` or a class name, mixed freely), ``speed`` (m/s, >= 0) and ``file`` (the
+    ``.npy`` file of the scan, relative to the directory). Each ``.npy`` file holds a ``[P, 4]``
+    (or ``[P, 3]``) array: sensor-frame x (ahead), y (left), z (up from the optical centre) in
+    metres (within :data:`MAX_POINT_METRES`) and intensity in [0, 255].
+    ``scanner.mount_height`` must be the height of the optical centre above the ground.
+    ``labels.csv`` is checked whole (:func:`read_scan_labels`) before any point cloud is read.
 
     Raises:
-        ScanTableError: for a missing file or column, a bad label or a malformed point cloud.
+        ScanTableError: for a missing file or column, a bad row (naming its line) or a malformed
+            point cloud (naming the file).
     """
     directory = Path(directory)
     scanner = scanner or ScannerSpec()
     features = features or FeatureSpec()
-    labels_path = directory / "labels.csv"
-    if not labels_path.is_file():
-        raise ScanTableError(f"{directory}: no labels.csv (one row per scan: drive, t, split, label, speed, file)")
-    table = pd.read_csv(labels_path)
-    for column in ("drive", "t", "split", "label", "speed", "file"):
-        if column not in table.columns:
-            raise ScanTableError(f"{labels_path}: missing column {column!r}")
-    if not pd.api.types.is_integer_dtype(table["label"].dtype):
-        names = {name: i for i, name in enumerate(CLASS_NAMES)}
-        unknown = sorted(set(table["label"].astype(str)) - set(names))
-        if unknown:
-            raise ScanTableError(f"{labels_path}: unknown label(s) {unknown}; use 0..3 or {', '.join(CLASS_NAMES)}")
-        table["label"] = table["label"].astype(str).map(names).astype(np.int64)
-    table = table.sort_values(["drive", "t"], kind="stable").reset_index(drop=True)
+    table = read_scan_labels(directory)
     rows: dict[str, list[np.ndarray]] = {}
     for _, group in table.groupby("drive", sort=True):
         previous = None
         for start in range(0, len(group), 16):
             files = group["file"].iloc[start : start + 16]
-            images = []
-            for name in files:
-                file = directory / str(name)
-                if not file.is_file():
-                    raise ScanTableError(f"{labels_path}: point cloud {name!r} not found")
-                try:
-                    points = np.load(file, allow_pickle=False)
-                    images.append(points_to_range_image(scanner, torch.from_numpy(np.asarray(points, np.float32))))
-                except ValueError as exc:
-                    raise ScanTableError(f"{file}: {exc}") from None
+            images = [load_point_cloud(directory / str(name), scanner) for name in files]
             ranges = torch.stack([r for r, _ in images])
             intensity = torch.stack([i for _, i in images])
             for key, value in _scan_rows(scanner, features, ranges, intensity, previous).items():
