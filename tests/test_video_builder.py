@@ -135,3 +135,66 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, args, message, monkey
     assert main(["traces", "build-video", *args, "--out", str(tmp_path / "b.parquet")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
+
+
+needs_cv2 = pytest.mark.skipif(importlib.util.find_spec("cv2") is None, reason="needs OpenCV (the video extra)")
+
+
+@needs_cv2
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--labels", "{tmp}/unknown.csv"], "clip 'nosuch' is not in this build (clips: square)"),
+        (["--labels", "{tmp}/range.csv"], "clip 'square' has frames 0..11, the labels name frame 50"),
+        (["--labels", "{tmp}/empty.csv"], "empty.csv is empty"),
+        (["--labels", "{tmp}/bad.csv"], "bad.csv, line 5: column 'label' must hold non-negative integers, got 'many'"),
+        (["{tmp}/broken.avi"], "clip 'broken': OpenCV cannot open the video"),
+        (["{tmp}/broken.mp4"], "OpenCV cannot open the video {tmp}/broken.mp4 (moov atom not found)"),
+        (["--out", "{tmp}"], "is a directory"),
+        (["--out", "{tmp}/a_file/bank.parquet"], "a_file is not a directory"),
+        (["--cache-dir", "{tmp}/a_file"], "--cache-dir {tmp}/a_file exists and is not a directory"),
+        (["--review-dir", "{tmp}/a_file"], "--review-dir {tmp}/a_file exists and is not a directory"),
+        (["--clip-weights", "nosuch=2"], "clip_weights name clips not in the build"),
+        (["--clip-weights", "square=nan"], "clip weights must be finite numbers >= 0"),
+        (["--clip-weights", "square=0"], "clip weights must not all be zero"),
+        (["--segment", "5,9"], "split 'train' has no run of 5 or more frames in any clip"),
+        (["--train", "0", "--val", "0", "--test", "0"], "no traces requested"),
+        (["--seed", "-1"], "seed must be an integer in [0, 2**64), got -1"),
+        (["--train", "100000", "--horizon", "80"], "more than the 2,000,000 a bank may hold"),
+    ],
+)
+def test_every_argument_and_clip_is_checked_before_any_model_runs(tmp_path, tiny_video, capsys, monkeypatch,
+                                                                  extra, message):
+    from offbench.envs.video import analysis
+
+    def never(*args, **kwargs):
+        raise AssertionError("a model ran before the arguments were checked")
+
+    monkeypatch.setattr(analysis, "analyse_clip_cached", never)
+    monkeypatch.setattr(analysis, "default_models", never)
+    (tmp_path / "unknown.csv").write_text("clip,frame,label\nsquare,1,0\nnosuch,2,1\n")
+    (tmp_path / "range.csv").write_text("clip,frame,label\nsquare,50,1\n")
+    (tmp_path / "empty.csv").write_text("")
+    # A comment and a blank line: the bad row is the file's line 5.
+    (tmp_path / "bad.csv").write_text("clip,frame,label\n# checked by hand\nsquare,1,0\n\nsquare,2,many\n")
+    (tmp_path / "broken.avi").write_text("not a video at all")
+    (tmp_path / "broken.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)) * 8)
+    (tmp_path / "a_file").write_text("a file")
+    args = [a.replace("{tmp}", str(tmp_path)) for a in extra]
+    videos = [str(tiny_video)] + ([args.pop(0)] if not args[0].startswith("--") else [])
+    out = ["--out", str(tmp_path / "bank.parquet")] if "--out" not in args else []
+    # The case's flags come last, so that they win over the small build's.
+    assert main(["traces", "build-video", *videos, *out, "--quiet", *SMALL, *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message.replace("{tmp}", str(tmp_path)) in err[0], err
+    assert not (tmp_path / "bank.parquet").exists()
+
+
+@needs_cv2
+def test_frames_are_counted_as_the_analysis_decodes_them(tiny_video):
+    from offbench.envs.video.analysis import count_frames, decode_frames
+
+    assert count_frames(tiny_video) == 12 == len(list(decode_frames(tiny_video)))
+    assert count_frames(tiny_video, max_frames=5, first_frame=4) == 5 == len(list(decode_frames(tiny_video, 5, 4)))
+    with pytest.raises(ValueError, match="no decodable frame"):
+        count_frames(tiny_video, first_frame=40)

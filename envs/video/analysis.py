@@ -9,9 +9,14 @@ frame differences and the embedding are computed.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
-from collections.abc import Callable
+import os
+import re
+import sys
+import tempfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +36,15 @@ from offbench.envs.video.detectors import (
 )
 from offbench.envs.video.frames import box_height_fraction, brightness, sharpness, thumbnail
 
-__all__ = ["Models", "default_models", "decode_frames", "analyse_clip", "JPEG_QUALITY", "ANALYSIS_VERSION"]
+__all__ = [
+    "Models",
+    "default_models",
+    "decode_frames",
+    "count_frames",
+    "analyse_clip",
+    "JPEG_QUALITY",
+    "ANALYSIS_VERSION",
+]
 
 #: JPEG quality of the frame a cloud query uploads (its size is the query's payload).
 JPEG_QUALITY = 90
@@ -78,6 +91,71 @@ def default_models() -> Models:
     return Models(HaarRobot(), HaarTrigger(), DlibCnnCloud(), [DlibHogVoter(), YuNetVoter()])
 
 
+@contextlib.contextmanager
+def _native_stderr_kept() -> Iterator[list[str]]:
+    """Keep what native code (FFmpeg inside OpenCV) prints on file descriptor 2 off the terminal.
+
+    Yields a list that holds, once the block ends, the first line printed (FFmpeg's
+    ``[mov,mp4,... @ 0x...]`` prefix removed), so that the one-line error can carry it. Where
+    descriptor 2 cannot be redirected, nothing is kept and nothing changes.
+    """
+    said: list[str] = []
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):
+        yield said
+        return
+    with tempfile.TemporaryFile() as log:
+        os.dup2(log.fileno(), 2)
+        try:
+            yield said
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            log.seek(0)
+            lines = [line.strip() for line in log.read(4096).decode("utf-8", "replace").splitlines() if line.strip()]
+            if lines:
+                said.append(re.sub(r"^\[[^\]]*@ 0x[0-9a-f]+\]\s*", "", lines[0]))
+
+
+def _open_video(path: str | Path) -> Any:
+    """An opened ``cv2.VideoCapture`` of a file, or a one-line ValueError with FFmpeg's reason."""
+    cv2 = require_cv2()
+    with _native_stderr_kept() as said:
+        capture = cv2.VideoCapture(str(path))
+        opened = capture.isOpened()
+    if not opened:
+        capture.release()
+        reason = f" ({said[0]})" if said else ""
+        raise ValueError(f"OpenCV cannot open the video {path}{reason}")
+    return capture
+
+
+def count_frames(path: str | Path, max_frames: int | None = None, first_frame: int = 0) -> int:
+    """How many frames :func:`decode_frames` yields, found by demuxing the file (no model runs).
+
+    A build counts every clip's frames before it analyses any, so that a clip that cannot be
+    read, or a labels file naming frames a clip does not have, stops it before the slow part.
+
+    Raises:
+        ValueError: if OpenCV cannot open the file or it has no frame there.
+    """
+    capture = _open_video(path)
+    count = 0
+    try:
+        for _ in range(first_frame):
+            if not capture.grab():
+                break
+        while (max_frames is None or count < max_frames) and capture.grab():
+            count += 1
+    finally:
+        capture.release()
+    if count == 0:
+        raise ValueError(f"the video {path} has no decodable frame")
+    return count
+
+
 def decode_frames(path: str | Path, max_frames: int | None = None, first_frame: int = 0):
     """Yield the BGR ``uint8`` frames of a video file in order, from ``first_frame`` on.
 
@@ -87,10 +165,7 @@ def decode_frames(path: str | Path, max_frames: int | None = None, first_frame: 
     Raises:
         ValueError: if OpenCV cannot open the file or it has no frame there.
     """
-    cv2 = require_cv2()
-    capture = cv2.VideoCapture(str(path))
-    if not capture.isOpened():
-        raise ValueError(f"OpenCV cannot open the video {path}")
+    capture = _open_video(path)
     count = 0
     try:
         for _ in range(first_frame):

@@ -20,6 +20,7 @@ This is the cheap, pure half of a build (numpy and pandas only): it takes the fr
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -38,12 +39,20 @@ __all__ = [
     "SplitLayout",
     "TraceCutting",
     "frame_splits",
+    "check_cutting",
+    "MAX_BANK_STEPS",
     "assemble_bank",
     "split_rows",
     "select_traces",
     "step_payload_bytes",
     "bank_statistics",
 ]
+
+#: Most steps (traces x horizon, every split together) a built bank may hold: fifty times the
+#: default bank's 40,000. The bank is a table of one row per step, about 300 bytes each in memory
+#: while it is cut and written, so this is about 0.6 GB; a larger request would exhaust memory
+#: after every frame has been analysed.
+MAX_BANK_STEPS = 2_000_000
 
 #: The input features phi(x_t), in observation order.
 FEATURE_NAMES = ("frame_diff", "sharpness", "brightness", "trigger_conf", "trigger_box")
@@ -113,6 +122,14 @@ class TraceCutting:
         for split, size in self.split_sizes().items():
             if split not in _SPLITS or int(size) < 0:
                 raise ValueError(f"split sizes must be non-negative counts of {_SPLITS}, got {split}={size}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**64:
+            raise ValueError(f"seed must be an integer in [0, 2**64), got {self.seed!r}")
+        steps = self.horizon * sum(int(v) for v in self.split_sizes().values())
+        if steps > MAX_BANK_STEPS:
+            raise ValueError(
+                f"{sum(self.split_sizes().values()):,} traces of {self.horizon:,} steps are {steps:,} steps, more than "
+                f"the {MAX_BANK_STEPS:,} a bank may hold (one row per step, about 300 bytes each in memory)"
+            )
 
 
 def frame_splits(num_frames: int, layout: SplitLayout) -> np.ndarray:
@@ -135,6 +152,41 @@ def _runs(splits: np.ndarray, split: str, shortest: int) -> list[tuple[int, int]
     hit = np.concatenate([[False], splits == split, [False]])
     edges = np.flatnonzero(hit[1:] != hit[:-1])
     return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2]) if b - a >= shortest]
+
+
+def check_cutting(frame_counts: Mapping[str, int], layout: SplitLayout | None = None,
+                  cutting: TraceCutting | None = None) -> None:
+    """Refuse a cutting the clips cannot give, from their frame counts alone (before any model runs).
+
+    The checks :func:`assemble_bank` would make once every frame is analysed: the clip weights
+    name clips of the build and are finite and >= 0, some traces are requested, and every split
+    that asks for traces has a run of ``segment[0]`` frames in a clip of non-zero weight.
+
+    Raises:
+        ValueError: naming the problem.
+    """
+    layout = layout or SplitLayout()
+    cutting = cutting or TraceCutting()
+    clips = list(frame_counts)
+    weights = dict(cutting.clip_weights or {})
+    unknown = sorted(set(weights) - set(clips))
+    if unknown:
+        raise ValueError(f"clip_weights name clips not in the build: {unknown} (clips: {clips})")
+    bad = {name: w for name, w in weights.items() if not (math.isfinite(w) and w >= 0)}
+    if bad:
+        raise ValueError(f"clip weights must be finite numbers >= 0, got {bad}")
+    sizes = cutting.split_sizes()
+    if not any(sizes.values()):
+        raise ValueError("no traces requested (every split asks for 0)")
+    shortest = cutting.segment[0]
+    for split_name in _SPLITS:
+        if not sizes.get(split_name):
+            continue
+        found = [n for n in clips if _runs(frame_splits(int(frame_counts[n]), layout), split_name, shortest)]
+        if not found:
+            raise ValueError(f"split {split_name!r} has no run of {shortest} or more frames in any clip")
+        if sum(float(weights.get(n, 1.0)) for n in found) <= 0:
+            raise ValueError(f"clip weights must not all be zero for the clips with {split_name!r} frames")
 
 
 def _calibrate(frames: pd.DataFrame, train: np.ndarray, model: str) -> ScoreCalibration:

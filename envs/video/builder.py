@@ -109,15 +109,48 @@ def _timing(frames: pd.DataFrame, names: list[str]) -> dict[str, dict[str, float
     return out
 
 
-def _check_labels(labels: pd.DataFrame, frames: pd.DataFrame, source: str) -> None:
-    counts = frames.groupby("clip")["frame"].max().to_dict()
+def _check_labels(labels: pd.DataFrame, ranges: Mapping[str, tuple[int, int]], source: str) -> None:
+    """Every label names a clip of the build and a frame it has (``ranges``: first and last frame)."""
     for row in labels.itertuples(index=False):
-        if row.clip not in counts:
-            raise VideoBuildError(f"{source}: clip {row.clip!r} is not in this build (clips: {', '.join(counts)})")
-        if row.frame > counts[row.clip]:
+        if row.clip not in ranges:
+            raise VideoBuildError(f"{source}: clip {row.clip!r} is not in this build (clips: {', '.join(ranges)})")
+        first, last = ranges[row.clip]
+        if not first <= row.frame <= last:
             raise VideoBuildError(
-                f"{source}: clip {row.clip!r} has frames 0..{counts[row.clip]}, the labels name frame {row.frame}"
+                f"{source}: clip {row.clip!r} has frames {first}..{last}, the labels name frame {row.frame}"
             )
+
+
+def _check_output(out: Path, cache_dir: str | Path | None, review_dir: str | Path | None) -> None:
+    """The bank file and the directories a build writes can be written, before anything runs."""
+    if out.is_dir():
+        raise VideoBuildError(f"--out {out} is a directory; give a file name such as {out / 'video_bank.parquet'}")
+    for parent in (out.parent, *out.parent.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                raise VideoBuildError(f"--out {out}: {parent} is not a directory")
+            break
+    for flag, directory in (("--cache-dir", cache_dir), ("--review-dir", review_dir)):
+        if directory is not None and Path(directory).exists() and not Path(directory).is_dir():
+            raise VideoBuildError(f"{flag} {directory} exists and is not a directory")
+
+
+def _frame_ranges(clips: Sequence[Clip], say: Callable[[str], None]) -> dict[str, tuple[int, int]]:
+    """Open every clip and count its frames (no model runs): its first and last frame."""
+    from offbench.envs.video.analysis import count_frames
+    from offbench.envs.video.detectors import VideoExtraMissing
+
+    ranges = {}
+    for clip in clips:
+        try:
+            count = count_frames(clip.path, clip.max_frames, clip.first_frame)
+        except VideoExtraMissing as exc:
+            raise VideoBuildError(str(exc)) from None
+        except ValueError as exc:
+            raise VideoBuildError(f"clip {clip.name!r}: {exc}") from None
+        ranges[clip.name] = (clip.first_frame, clip.first_frame + count - 1)
+    say(f"{len(clips)} clip(s), {sum(b - a + 1 for a, b in ranges.values())} frames")
+    return ranges
 
 
 def build_video_bank(
@@ -151,16 +184,16 @@ def build_video_bank(
     Returns:
         A :class:`BuildReport`.
 
+    Every argument is checked, and every clip opened and its frames counted, before any model
+    runs: a bad labels file, an unreadable clip, an output that cannot be written or a cutting the
+    clips cannot give stops the build in the first seconds.
+
     Raises:
-        VideoBuildError: for an unknown clip, a missing file, a bad labels file, a clip name
-            used twice or a missing ``video`` extra (one line each).
+        VideoBuildError: for an unknown clip, a missing or unreadable file, a bad labels file
+            (or one naming a clip or frame the build does not have), a clip name used twice, an
+            output that is a directory, a cutting the clips cannot give, or a missing ``video``
+            extra (one line each).
     """
-    import pandas as pd
-
-    from offbench.atomic import atomic_write_text
-    from offbench.envs.video.bank import assemble_bank
-    from offbench.envs.video.labels import ground_truth, read_labels
-
     started = time.perf_counter()
     say = progress or (lambda text: None)
     try:
@@ -172,12 +205,28 @@ def build_video_bank(
     names = [c.name for c in clips]
     if len(set(names)) != len(names):
         raise VideoBuildError(f"two clips share a name: {names}; rename a file or pass Clip objects")
+    _check_output(Path(out), cache_dir, review_dir)
+    # Imported after the checks that need none of them (pandas and torch take seconds to import).
+    import pandas as pd
+
+    from offbench.atomic import atomic_write_text
+    from offbench.envs.video.bank import SplitLayout, TraceCutting, assemble_bank, check_cutting
+    from offbench.envs.video.labels import ground_truth, read_labels
+
     label_table = None
     if labels is not None:
         try:
             label_table = read_labels(labels)
         except ValueError as exc:
             raise VideoBuildError(str(exc)) from None
+    ranges = _frame_ranges(clips, say)
+    if label_table is not None:
+        _check_labels(label_table, ranges, str(labels))
+    try:
+        check_cutting({name: b - a + 1 for name, (a, b) in ranges.items()}, layout or SplitLayout(),
+                      cutting or TraceCutting())
+    except ValueError as exc:
+        raise VideoBuildError(str(exc)) from None
     try:
         from offbench.envs.video.analysis import analyse_clip_cached, default_models
         from offbench.envs.video.detectors import VideoExtraMissing
@@ -201,7 +250,9 @@ def build_video_bank(
         tables.append(table)
     frames = pd.concat(tables, ignore_index=True)
     if label_table is not None:
-        _check_labels(label_table, frames, str(labels))
+        # Counted again on the frames analysed (a frame that demuxed but did not decode is missing).
+        analysed = frames.groupby("clip")["frame"].agg(["min", "max"])
+        _check_labels(label_table, {str(c): (int(r["min"]), int(r["max"])) for c, r in analysed.iterrows()}, str(labels))
     voter_columns = [f"{name}_count" for name in models.voter_names]
     frames = ground_truth(frames, voter_columns, label_table)
     disputed_mask = frames[voter_columns].clip(upper=2).nunique(axis=1) > 1

@@ -75,27 +75,43 @@ def read_labels(path: str | Path) -> pd.DataFrame:
     path = Path(path)
     if not path.exists():
         raise LabelFileError(f"labels file not found: {path}")
+    if path.is_dir():
+        raise LabelFileError(f"labels file {path} is a directory")
     try:
         table = pd.read_csv(path, comment="#", dtype={"clip": str})
-    except (pd.errors.ParserError, UnicodeDecodeError) as exc:
-        raise LabelFileError(f"{path} is not a readable CSV file: {exc}") from None
+        lines = _data_lines(path.read_text(encoding="utf-8"))
+    except pd.errors.EmptyDataError:
+        raise LabelFileError(f"{path} is empty: it needs the header clip,frame,label[,note]") from None
+    except (pd.errors.ParserError, UnicodeDecodeError, OSError) as exc:
+        raise LabelFileError(f"{path} is not a readable CSV file: {str(exc).strip().splitlines()[0]}") from None
+    # The file line of each row (the header is lines[0]), when comments and blank lines allow it.
+    where = (lambda i: f"{path}, line {lines[i + 1]}") if len(lines) == len(table) + 1 else (lambda i: str(path))
     for column in LABEL_COLUMNS:
         if column not in table.columns:
             raise LabelFileError(f"{path}: missing column {column!r} (needs clip, frame, label)")
     for column in ("frame", "label"):
         values = pd.to_numeric(table[column], errors="coerce")
-        if values.isna().any() or (values != values.round()).any() or (values < 0).any():
-            bad = table.loc[values.isna() | (values != values.round()) | (values < 0), column].iloc[0]
-            raise LabelFileError(f"{path}: column {column!r} must hold non-negative integers, got {bad!r}")
+        wrong = values.isna() | (values != values.round()) | (values < 0) | (values >= 2**53)
+        if wrong.any():
+            i = int(np.flatnonzero(wrong.to_numpy())[0])
+            raise LabelFileError(f"{where(i)}: column {column!r} must hold non-negative integers, got {table[column].iloc[i]!r}")
         table[column] = values.astype(np.int64)
+    if table["clip"].isna().any():
+        raise LabelFileError(f"{where(int(np.flatnonzero(table['clip'].isna().to_numpy())[0]))}: the clip is empty")
     table["label"] = count_class(table["label"].to_numpy())
     duplicated = table.duplicated(["clip", "frame"])
     if duplicated.any():
-        row = table[duplicated].iloc[0]
-        raise LabelFileError(f"{path}: frame {row['frame']} of clip {row['clip']!r} is labelled twice")
+        i = int(np.flatnonzero(duplicated.to_numpy())[0])
+        row = table.iloc[i]
+        raise LabelFileError(f"{where(i)}: frame {row['frame']} of clip {row['clip']!r} is labelled twice")
     if "note" not in table.columns:
         table["note"] = ""
     return table[["clip", "frame", "label", "note"]].reset_index(drop=True)
+
+
+def _data_lines(text: str) -> list[int]:
+    """The 1-based numbers of the lines pandas reads as the header and rows (not blank, not comments)."""
+    return [n for n, line in enumerate(text.splitlines(), start=1) if line.strip() and not line.lstrip().startswith("#")]
 
 
 def ground_truth(
