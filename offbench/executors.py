@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -43,6 +44,9 @@ __all__ = [
     "make_executor",
     "require_ray",
     "RayUnavailableError",
+    "RayConnectionError",
+    "check_ray_address",
+    "RAY_CONNECT_SECONDS",
     "quiet_torchrl",
 ]
 
@@ -228,6 +232,77 @@ def require_ray() -> Any:
     return ray
 
 
+class RayConnectionError(ConnectionError):
+    """No Ray cluster answers at the address given (the message names it and how long offbench waited)."""
+
+
+#: How long offbench waits for a Ray cluster's address to accept a connection before it gives up
+#: (Ray itself retries for minutes, silently). ``OFFBENCH_RAY_CONNECT_SECONDS`` overrides it.
+RAY_CONNECT_SECONDS = 30.0
+
+
+def _connect_seconds() -> float:
+    text = os.environ.get("OFFBENCH_RAY_CONNECT_SECONDS", "").strip()
+    try:
+        value = float(text) if text else RAY_CONNECT_SECONDS
+    except ValueError:
+        value = RAY_CONNECT_SECONDS
+    return value if 0 < value < float("inf") else RAY_CONNECT_SECONDS
+
+
+def _host_and_port(address: str) -> tuple[str, int]:
+    """``host:port`` (or ``ray://host:port``, ``[v6]:port``) split, or a one-line ValueError."""
+    text = address.strip()
+    for scheme in ("ray://", "http://", "https://"):
+        if text.startswith(scheme):
+            text = text[len(scheme):]
+    host, sep, port = text.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isascii() or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"--address must be auto or HOST:PORT (e.g. 10.0.0.5:6379), got {address!r}")
+    return host, int(port)
+
+
+def check_ray_address(address: str | None, timeout: float | None = None) -> None:
+    """Wait until a Ray cluster's address accepts a connection, at most ``timeout`` seconds.
+
+    ``ray.init(address=...)`` retries an address where nothing listens for minutes and says
+    nothing offbench can show; this check asks the address itself first (a TCP connection, no
+    Ray), every second, and gives up in one line. ``None`` and ``"auto"`` (Ray finds its own
+    cluster, and says at once when there is none) are not checked.
+
+    Args:
+        address: what ``--address`` gave.
+        timeout: seconds to wait (default :data:`RAY_CONNECT_SECONDS`, or
+            ``OFFBENCH_RAY_CONNECT_SECONDS`` from the environment).
+
+    Raises:
+        ValueError: for an address that is not ``auto`` or ``HOST:PORT``.
+        RayConnectionError: if nothing accepted a connection within ``timeout`` seconds.
+    """
+    if address is None or address.strip().lower() == "auto":
+        return
+    host, port = _host_and_port(address)
+    wait = _connect_seconds() if timeout is None else float(timeout)
+    deadline = time.monotonic() + wait
+    reason = "no answer"
+    while True:
+        left = deadline - time.monotonic()
+        try:
+            with socket.create_connection((host, port), timeout=max(0.1, min(2.0, left))):
+                return
+        except OSError as exc:
+            reason = exc.strerror or type(exc).__name__
+        left = deadline - time.monotonic()
+        if left <= 0:
+            break
+        time.sleep(min(1.0, left))
+    raise RayConnectionError(
+        f"no Ray cluster answers at {host}:{port} ({reason}, for {wait:g} s); start one there with "
+        f"`ray start --head --port {port}`, or leave out --address to start a local Ray"
+    )
+
+
 @dataclass
 class RayExecutor:
     """Every cell as a Ray task (one CPU), on a local Ray started for the run or on a cluster.
@@ -255,6 +330,8 @@ class RayExecutor:
         """See :meth:`Executor.run`."""
         ray = require_ray()
         started_here = not ray.is_initialized()
+        if started_here and self.address is not None:
+            check_ray_address(self.address)
         if started_here:
             options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
             if self.address is None:
