@@ -15,6 +15,7 @@ starts and returns the episodes table of the grid's cells with every cell's outc
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -28,13 +29,13 @@ from offbench.cells import Cell, CellOutcome, CheckedCell
 from offbench.checking import check_cells
 from offbench.contract import REFERENCE_IDS
 from offbench.evaluation import EvalProtocol
-from offbench.executors import EXECUTORS, require_ray
+from offbench.executors import EXECUTORS, check_ray_address, require_ray
 from offbench.grid import Grid, GridError, available_cpus, load_grid, parse_workers
 from offbench.pipeline import run_grid
 from offbench.results import ResultsError
 from offbench.schema import EPISODES_FILE
 
-__all__ = ["run", "plan", "Plan", "RunResult"]
+__all__ = ["run", "plan", "Plan", "RunResult", "check_seed", "GRID_ARGUMENTS"]
 
 
 @dataclass
@@ -96,6 +97,48 @@ def _positive_int(name: str, value: int) -> int:
     return value
 
 
+#: Seeds are unsigned 64-bit integers (the range torch's generators take), as on the command line.
+SEED_LIMIT = 2**64
+
+
+def _listed(name: str, value: Any, noun: str) -> list[Any]:
+    """A list argument as a list; a string (which Python would split into its characters), a
+    mapping or a lone value is refused, naming the argument."""
+    if isinstance(value, (str, bytes)):
+        hint = f"; write {name}=[{value!r}]" if noun.endswith("ids") else ""
+        raise GridError(f"{name} must be a list of {noun}, got the string {value!r}{hint}")
+    if isinstance(value, Mapping) or not isinstance(value, Iterable):
+        hint = f"; write {name}=[{value!r}]" if isinstance(value, (int, float)) and not isinstance(value, bool) else ""
+        raise GridError(f"{name} must be a list of {noun}, got {value!r}{hint}")
+    return list(value)
+
+
+def _id_list(name: str, value: Any, noun: str) -> list[str]:
+    items = _listed(name, value, noun)
+    for item in items:
+        if not isinstance(item, str):
+            raise GridError(f"{name} must be a list of {noun} (strings), got {item!r} in it")
+    return items
+
+
+def check_seed(value: Any, name: str = "seed") -> int:
+    """A seed as an int: an integer in [0, 2**64), not a bool, a float or a string.
+
+    Raises:
+        GridError: naming ``name`` and the value (``seed=1.5`` is not seed 1, ``-1`` is not
+            seed 2**64 - 1).
+    """
+    if isinstance(value, bool) or not hasattr(value, "__index__") or not 0 <= int(value) < SEED_LIMIT:
+        raise GridError(f"{name} must be an integer in [0, 2**64), got {value!r}")
+    return int(value)
+
+
+def _flag(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise GridError(f"{name} must be True or False, got {value!r}")
+    return value
+
+
 def make_grid(
     grid: str | Path | Grid | None = None,
     *,
@@ -132,15 +175,14 @@ def make_grid(
         base = Grid(seeds=[0, 1, 2], budget="quick" if default else "default",
                     workers=available_cpus() if default else 1, out="results/default" if default else "results")
     if envs is not None:
-        base.envs = list(envs)
+        base.envs = _id_list("envs", envs, "env ids")
     if algos is not None:
-        base.algos = list(algos)
+        base.algos = _id_list("algos", algos, "algorithm ids")
     if seeds is not None:
-        base.seeds = [int(s) if not isinstance(s, bool) else s for s in seeds]
-        bad = [s for s in base.seeds if isinstance(s, bool) or not isinstance(s, int) or s < 0]
-        if bad:
-            raise GridError(f"seeds must be non-negative integers, got {bad[0]!r}")
+        base.seeds = [check_seed(s, "seeds") for s in _listed("seeds", seeds, "integer seeds")]
     if out is not None:
+        if not isinstance(out, (str, os.PathLike)):
+            raise GridError(f"out must be a path (a string or a pathlib.Path), got {out!r}")
         if not str(out).strip():
             raise GridError("the results directory (--out) is empty")
         base.out = str(out)
@@ -152,23 +194,50 @@ def make_grid(
     if trials is not None:
         protocol["trials"] = _positive_int("trials", trials)
     if budget_fracs is not None:
-        protocol["budget_fracs"] = tuple(budget_fracs)
+        protocol["budget_fracs"] = tuple(_listed("budget_fracs", budget_fracs, "budget fractions"))
     if protocol:
         try:
             base.protocol = EvalProtocol.from_config(base.protocol.to_dict(), **protocol)
         except (TypeError, ValueError) as exc:
             raise GridError(str(exc)) from None
     if quick is not None:
-        base.budget = "quick" if quick else "default"
+        base.budget = "quick" if _flag("quick", quick) else "default"
     if frames is not None:
         base.train["frames"] = _positive_int("frames", frames)
     if time_limit is not None:
         base.train["time_limit"] = _finite_positive("time_limit", time_limit)
+    if env_options is not None and not isinstance(env_options, Mapping):
+        raise GridError(f"env_options must be a dict of option names to values, got {env_options!r}")
     if env_options:
         base.env_options.update(env_options)
+    if algo_options is not None and not isinstance(algo_options, Mapping):
+        raise GridError(f"algo_options must be a dict {{algo: {{option: value}}}}, got {algo_options!r}")
     for algo, options in (algo_options or {}).items():
+        if not isinstance(options, Mapping):
+            raise GridError(f"algo_options must be a dict {{algo: {{option: value}}}}: the value of {algo!r} is "
+                            f"{options!r}, not a dict")
         base.algo_options.setdefault(algo, {}).update(options)
     return base
+
+
+#: The keyword arguments :func:`run` and :func:`plan` pass on to :func:`make_grid`.
+GRID_ARGUMENTS = ("envs", "algos", "seeds", "out", "workers", "num_traces", "budget_fracs", "trials", "frames",
+                  "time_limit", "quick", "env_options", "algo_options")
+
+
+def _check_call(overrides: Mapping[str, Any], flags: Mapping[str, Any], executor: Any, address: Any) -> None:
+    """The arguments of :func:`run` and :func:`plan` that are not the grid's: names and types."""
+    for name in overrides:
+        if name not in GRID_ARGUMENTS:
+            close = difflib.get_close_matches(name, GRID_ARGUMENTS, n=2, cutoff=0.6)
+            hint = f"; did you mean {', '.join(close)}?" if close else ""
+            raise GridError(f"run() has no argument {name!r}{hint} (its grid arguments: {', '.join(GRID_ARGUMENTS)})")
+    for name, value in flags.items():
+        _flag(name, value)
+    if not isinstance(executor, str):
+        raise GridError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if address is not None and not isinstance(address, str):
+        raise GridError(f"address must be a string (auto or HOST:PORT), got {address!r}")
 
 
 def plan(
@@ -187,9 +256,15 @@ def plan(
             for bad input, before any work starts (one line each); ``RayUnavailableError`` for
             ``executor="ray"`` without Ray installed.
     """
+    _check_call(overrides, {"yes": yes, "references": references}, executor, address)
     _check_executor(executor, address)
     made = _plan(grid, yes=yes, references=references, **overrides)
     made.executor, made.address = executor, address
+    if executor == "ray":
+        try:
+            check_ray_address(address)  # a bounded wait: Ray retries an address for minutes
+        except ValueError as exc:
+            raise GridError(str(exc)) from None
     return made
 
 
@@ -213,6 +288,8 @@ def _plan(
     **overrides: Any,
 ) -> Plan:
     if grid is not None and not isinstance(grid, (str, Path, Grid)):
+        if not isinstance(grid, Iterable) or isinstance(grid, Mapping):
+            raise GridError(f"run() takes a grid file, a Grid or a list of Cells, got {grid!r}")
         cells = list(grid)
         if not all(isinstance(c, Cell) for c in cells):
             raise GridError("run() takes a grid file, a Grid or a list of Cells")
@@ -328,5 +405,8 @@ def run(
         For bad input, before any work starts: ``GridError``, ``OptionError``,
         ``UnknownIdError``, ``BrokenEntryError``, ``GridTooLargeError`` or ``ValueError``.
     """
+    _check_call(overrides, {"resume": resume, "progress": progress}, executor, address)
+    if on_done is not None and not callable(on_done):
+        raise GridError(f"on_done must be a function of one outcome, got {on_done!r}")
     checked = plan(grid, yes=yes, references=references, executor=executor, address=address, **overrides)
     return execute(checked, resume=resume, progress=progress, on_done=on_done)

@@ -64,13 +64,17 @@ def make_env(
     Raises:
         UnknownIdError: for an id that is not registered (the message lists close matches).
         OptionError: for an option the scenario does not take or a value it does not accept.
-        ValueError: for a bad split or batch size.
+        ValueError: for a bad split, batch size or seed (an integer in [0, 2**64)).
     """
     entry = env_registry.get(env_id)
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
     if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+    # As the command line and Gymnasium: seed=-1 is not 2**64 - 1, and seed=1.5 is not seed 1.
+    if isinstance(seed, bool) or not hasattr(seed, "__index__") or not 0 <= int(seed) < 2**64:
+        raise ValueError(f"seed must be an integer in [0, 2**64), got {seed!r}")
+    seed = int(seed)
     checked = check_env_options(env_id, options)
     if privileged:
         checked["privileged"] = True

@@ -6,7 +6,9 @@ An :class:`Option` says what a value may be: its kind (``bool``, ``int``, ``floa
 starts and raises :class:`OptionError` with one line that names the option and the problem:
 
 * booleans are ``true`` or ``false`` (the text ``"no"`` is not a boolean);
-* integers are not booleans, and ``10.7`` is not an integer;
+* integers are not booleans, ``10.7`` is not an integer, and an integer beyond 64 bits (signed,
+  as TOML's) is refused naming the option, unless the option's own range goes further (every
+  integer option ends up in a tensor, a seed or a count of 64 bits at most);
 * floats are finite unless the option says otherwise (``nan`` and ``inf`` are refused);
 * strings and paths are not empty;
 * an unknown option is refused with the close matches and the list of known ones.
@@ -255,6 +257,8 @@ class Option:
             value = float(value)
             if math.isnan(value) or (self.finite and math.isinf(value)):
                 raise bad()
+        if kind == "int" and _beyond_64_bits(value, self.low, self.high):
+            raise bad(f"{self.describe_range()} that fits in 64 bits (-2**63 to 2**63 - 1)")
         if self.choices is not None and value not in self.choices:
             raise bad()
         if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
@@ -262,6 +266,16 @@ class Option:
         if self.high is not None and (value > self.high or (self.high_open and value == self.high)):
             raise bad()
         return value
+
+
+#: Signed 64-bit integers: TOML's integers, and what int64 tensors and most seeds hold.
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+
+
+def _beyond_64_bits(value: int, low: float | None, high: float | None) -> bool:
+    """Whether an integer lies outside int64 on a side the declared range leaves open (a declared
+    bound refuses it by itself)."""
+    return (value > INT64_MAX and high is None) or (value < INT64_MIN and low is None)
 
 
 def _fmt(x: float) -> str:

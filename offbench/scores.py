@@ -294,8 +294,12 @@ def summary_table(
         it). Sorted by block, then best IQM first.
 
     Raises:
-        ValueError: if a block lacks its references (see :func:`add_normalized_score`).
+        ValueError: if a block lacks its references (see :func:`add_normalized_score`), or
+            ``episodes`` is not a DataFrame or is empty.
     """
+    if not isinstance(episodes, pd.DataFrame) or episodes.empty:
+        got = "an empty table" if isinstance(episodes, pd.DataFrame) else f"{type(episodes).__name__} {episodes!r:.40}"
+        raise ValueError(f"episodes must be a non-empty episodes table (a DataFrame), got {got}: nothing to summarise")
     scored = add_normalized_score(episodes)
     per_run = run_table(scored)
     scored_episodes = per_run.groupby([*BLOCK_KEYS, "algo"])["episodes"].sum()
