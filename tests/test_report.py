@@ -509,6 +509,18 @@ def test_seed_curves_by_hand(tmp_path):
     assert table["mean"].tolist() == [1.0, 5.5, 3.0] and table["seeds"].tolist() == [1, 2, 1]
 
 
+def test_a_header_only_train_csv_does_not_break_the_report(tmp_path):
+    """A learner stopped before its first logged batch leaves train.csv with its header alone; the
+    report reads it (no curve for that run) instead of failing on text columns."""
+    _references(tmp_path)
+    short = _write_run(tmp_path, "Toy-v0", "learner", [-40.0], run={"train": {"frames": 10, "seconds": 0.1}})
+    (short / "train.csv").write_text("frames,mean_return\n")
+    assert "no batch in which an episode ended" in read_curve(short / "train.csv", seed=0)
+    out = write_report(tmp_path, tmp_path / "report", reps=50)
+    rows = _by_policy(_sections((out / "leaderboard.md").read_text())["Toy-v0"])
+    assert "learner" in rows and (out / "index.html").exists()
+
+
 # ------------------------------------------------------------------ link scenarios
 def _link_run(root: Path, algo: str, returns, capacity: float, *, queries, delay, answers, lost, bytes_sent=426_000.0,
               step_seconds: float | None = 0.1) -> Path:
