@@ -262,7 +262,7 @@ NOT_RUN = {
     "offbench report /shared/offbench/default --out /shared/offbench/default/report":
         "docs/cluster.md: a results directory on a Ray cluster's shared disk",
 }
-README_RUN = "pip install -e . && offbench run"
+README_RUN = "pip install -e . -c reports/constraints.txt && offbench run"
 #: Flags that make any documented run tiny (a grid file's values are overridden by flags).
 TINY_RUN = [*TINY, "--frames", "2000", "--seeds", "0", "--workers", "1"]
 #: The full grid's learners would train again; one policy shows the same paths.
