@@ -15,10 +15,45 @@ from offbench.tuning import StudyResult, import_optuna, plan_study, run_study, s
 __all__ = ["register_cli", "override_text", "override_values", "docs_line"]
 
 
+#: Settings a per-env override never holds: the budget is the study's, not the env's.
+_BUDGET = ("frames", "time_limit")
+
+
+def _plain(value: Any) -> Any:
+    return list(value) if isinstance(value, (list, tuple)) else value
+
+
+def _best_config(result: StudyResult) -> tuple[Any, dict[str, Any]]:
+    from offbench.building import resolve_algo_config
+    from offbench.registry import algo_registry
+
+    entry = algo_registry.get(result.spec.algo)
+    options = {**result.spec.fixed, **(result.best or {}).get("settings", {})}
+    return entry, resolve_algo_config(entry, options, result.spec.env_id)
+
+
 def override_values(result: StudyResult) -> dict[str, Any]:
-    """The best trial's per-env override: the fixed settings (not the budget) and the searched ones."""
-    fixed = {k: v for k, v in result.spec.fixed.items() if k not in ("frames", "time_limit")}
-    return {**fixed, **(result.best or {}).get("settings", {})}
+    """The per-env table that makes the env's config the best trial's: every setting but the budget
+    in which that config differs from the policy's defaults (an existing table's values included,
+    since the new one replaces it)."""
+    from offbench.building import resolve_algo_config
+
+    entry, best = _best_config(result)
+    plain = resolve_algo_config(entry, {}, None)
+    return {k: v for k, v in best.items() if k not in _BUDGET and _plain(v) != _plain(plain.get(k))}
+
+
+def _replaced_by_preset(result: StudyResult) -> list[str]:
+    """Settings the table cannot give because the config's preset replaces an env's values."""
+    import dataclasses
+
+    from offbench.building import resolve_algo_config
+
+    entry, best = _best_config(result)
+    adopted = dataclasses.replace(entry, env_defaults={**entry.env_defaults, result.spec.env_id: override_values(result)})
+    budget = {k: v for k, v in result.spec.fixed.items() if k in _BUDGET}
+    config = resolve_algo_config(adopted, budget, result.spec.env_id)
+    return sorted(k for k in best if _plain(best[k]) != _plain(config.get(k)))
 
 
 def docs_line(result: StudyResult, command: str) -> str:
@@ -56,8 +91,15 @@ def override_text(result: StudyResult, command: str) -> str:
         lines.append(f"# Adopt: {spec.algo} has no config file: give these as [algo_options.{spec.algo}] of a grid "
                      "file (or --algo-opt), and the line below into docs/algorithms.md:")
     lines.append(f"# {docs_line(result, command)}")
+    values = override_values(result)
+    if not values:
+        lines.append(f'# (Empty: the best settings are the defaults; no [env."{spec.env_id}"] table is needed.)')
+    replaced = _replaced_by_preset(result) if spec.budget is not None else []
+    if replaced:
+        lines.append(f"# Warning: the preset replaces {', '.join(replaced)} of an env's table; give them with "
+                     "--algo-opt (or a grid file) instead.")
     lines.append(f'[env."{spec.env_id}"]')
-    lines += [f"{k} = {toml_value(v)}" for k, v in override_values(result).items()]
+    lines += [f"{k} = {toml_value(v)}" for k, v in values.items()]
     return "\n".join(lines) + "\n"
 
 

@@ -207,11 +207,14 @@ def test_a_learner_study_trains_reports_and_writes_a_loadable_override(tmp_path,
     text = resources.files("offbench.algorithms").joinpath("configs", "ppo.toml").read_text()
     values = PPOConfig.parse_values(text + "\n" + toml.read_text())
     override = values.env_defaults["Faces-v0"]
-    assert set(override) == {"num_envs", "lr", "entropy_coeff", "rollout", "epochs", "minibatches"}
-    assert override["num_envs"] == 16
-    config = PPOConfig.of({**values.defaults, **override})
-    assert config.minibatches <= config.num_envs
-    assert "| ppo | Faces-v0 | num_envs = 16, lr = " in out and "3,072 frames (custom)" in out
+    best = max(study.trials, key=lambda t: (t.value, -t.number))
+    # The table holds what differs from [defaults] (not the budget), and gives the best trial's config.
+    assert override["num_envs"] == 16 and "frames" not in override
+    assert all(values.defaults[k] != v for k, v in override.items())
+    adopted = {**values.defaults, **override}
+    assert adopted == {**values.defaults, "num_envs": 16, **best.user_attrs["settings"]}
+    assert PPOConfig.of(adopted).minibatches <= 16
+    assert "| ppo | Faces-v0 | num_envs = 16" in out and "3,072 frames (custom)" in out
 
 
 def test_pruner_reports_leave_training_unchanged(tmp_path, split_spy):
@@ -271,3 +274,28 @@ def test_every_documented_tune_command_plans(monkeypatch, tmp_path, capsys):
     for line in lines:
         code, _, err = _tune([*shlex.split(line)[2:], "--study-dir", str(tmp_path)], capsys)
         assert code == 130, (line, err)
+
+
+def test_the_override_holds_what_differs_from_the_defaults(tmp_path):
+    """The table gives the best trial's config on the env: only what differs from [defaults], an
+    empty table when nothing does, and a warning when a preset would replace its values."""
+    from offbench.tune_command import override_text, override_values
+    from offbench.tuning import StudyResult, plan_study
+
+    def result(algo, settings, **kwargs):
+        spec = plan_study(algo, "Faces-Staged-v0", quick=True, **kwargs)
+        best = {"number": 3, "value": -50.0, "settings": settings}
+        return StudyResult(spec, tmp_path / f"{spec.name}.db", {"complete": 4, "pruned": 0, "infeasible": 0, "failed": 0},
+                           best, 4, 0)
+
+    same = result("ppo", {"lr": 0.001, "entropy_coeff": 0.01, "rollout": 32, "epochs": 8, "minibatches": 8})
+    assert override_values(same) == {}
+    assert "(Empty: the best settings are the defaults" in override_text(same, "offbench tune ppo")
+    # a2c-lstm's existing Faces-Staged-v0 table (num_envs 1024 is not searched) is kept in the new one.
+    a2c = result("a2c-lstm", {"actor_lr": 0.002, "critic_lr": 0.001, "entropy_coeff": 0.05, "rollout": 16,
+                              "minibatches": 4})
+    assert override_values(a2c) == {"num_envs": 1024, "rollout": 16, "actor_lr": 0.002, "entropy_coeff": 0.05}
+    assert "Warning" not in override_text(a2c, "offbench tune a2c-lstm")
+    paper = result("a2c-lstm", {"entropy_coeff": 0.03}, algo_options={"preset": "paper"},
+                   space={"entropy_coeff": {"low": 0.001, "high": 0.1, "log": True}})
+    assert "# Warning: the preset replaces entropy_coeff" in override_text(paper, "offbench tune a2c-lstm")
