@@ -61,7 +61,8 @@ def docs_line(result: StudyResult, command: str) -> str:
     spec, best, counts = result.spec, result.best or {}, result.counts
     budget = f"{spec.frames:,} frames ({spec.budget})" if spec.frames is not None else "no training"
     current = f", current settings {result.current['value']:.3f}" if result.current is not None else ""
-    return (f"| {spec.algo} | {spec.env_id} | {settings_text(override_values(result))} | `{command}` | "
+    values = settings_text(override_values(result)) or "none (the defaults)"
+    return (f"| {spec.algo} | {spec.env_id} | {values} | `{command}` | "
             f"{sum(counts.values())} ({counts['complete']} complete, {counts['pruned']} pruned, "
             f"{counts['infeasible']} infeasible) | "
             f"{best.get('value', float('nan')):.3f}{current} (val {spec.val.label}, {budget}, seed {spec.seed}) |")

@@ -291,6 +291,7 @@ def test_the_override_holds_what_differs_from_the_defaults(tmp_path):
     same = result("ppo", {"lr": 0.001, "entropy_coeff": 0.01, "rollout": 32, "epochs": 8, "minibatches": 8})
     assert override_values(same) == {}
     assert "(Empty: the best settings are the defaults" in override_text(same, "offbench tune ppo")
+    assert "| ppo | Faces-Staged-v0 | none (the defaults) |" in override_text(same, "offbench tune ppo")
     # a2c-lstm's existing Faces-Staged-v0 table (num_envs 1024 is not searched) is kept in the new one.
     a2c = result("a2c-lstm", {"actor_lr": 0.002, "critic_lr": 0.001, "entropy_coeff": 0.05, "rollout": 16,
                               "minibatches": 4})
