@@ -11,7 +11,8 @@ The cases are the tables of tests/test_cli_errors.py (the command line: ``CASES`
 forked from one that imported offbench and torch once, and is killed at ``--timeout``. For each
 case it prints what happened, then a table of every defect class: how many of its cases are
 handled, i.e. bad input refused cleanly (exit status 2, or an exception of the API, in one line
-that holds the expected words, no traceback) and valid input run (exit status 0).
+that holds the expected words, no traceback, before any work: no cell ran and no clip was
+analysed) and valid input run (exit status 0).
 
 ``--before DIR`` runs every case against the code of another checkout too (say
 ``git archive COMMIT | tar -x -C DIR``), with the same Python and its installed libraries:
@@ -145,12 +146,14 @@ def build_cases(modules: dict, root: Path, only_new: bool) -> list[dict]:
     return cases
 
 
-def classify(case: dict, folder: Path) -> tuple[str, str]:
-    """One word for what happened to a case, and the line that says it."""
+def classify(case: dict, folder: Path, markers: tuple[str, ...] = ()) -> tuple[str, str]:
+    """One word for what happened to a case, and the line that says it (``markers``: what a
+    command prints on stdout once work has started)."""
     result_file = folder / "result.json"
     stderr = (folder / "stderr").read_text(errors="replace") if (folder / "stderr").exists() else ""
+    stdout = (folder / "stdout").read_text(errors="replace") if (folder / "stdout").exists() else ""
     if not result_file.exists():
-        return "hang (killed at --timeout)", ""
+        return "still running at --timeout", ""
     result = json.loads(result_file.read_text())
     lines = [line for line in stderr.strip().splitlines() if line.strip()]
     last = lines[-1][:110] if lines else ""
@@ -173,6 +176,10 @@ def classify(case: dict, folder: Path) -> tuple[str, str]:
     if rc == 0:
         return ("ran" if case["input"] == "sound" else "accepted"), last
     if rc == 2 and errors:
+        if case["input"] == "sound":
+            return "refused valid input", last
+        if any(marker in stdout for marker in markers):
+            return "refused after work started", last
         if len(lines) > 1:
             return "more than one line", last
         return ("clean refusal" if case["fragment"] in errors[0] else "unclear message"), last
@@ -194,7 +201,8 @@ def run_all(python: str, source: str, modules: dict, root: Path, only_new: bool,
     total = timeout * (len(cases) + 2)
     subprocess.run([python, "-c", DRIVER, source, str(work / "cases.json"), str(root), str(timeout)], env=env,
                    timeout=total, check=False, stdout=subprocess.DEVNULL)
-    return cases, {case["id"]: classify(case, root / "bench" / case["id"]) for case in cases}
+    markers = tuple(getattr(modules["test_cli_errors"], "WORK_MARKERS", ()))
+    return cases, {case["id"]: classify(case, root / "bench" / case["id"], markers) for case in cases}
 
 
 def main() -> None:

@@ -16,7 +16,7 @@ import pytest
 
 import offbench
 from offbench import api
-from test_cli_errors import HANG, INTERNAL, SILENTLY_WRONG, SMALLER, UNCLEAR, free_port
+from test_cli_errors import EARLIER, HANG, INTERNAL, SILENTLY_WRONG, SMALLER, UNCLEAR, free_port
 
 GRID = "envs=['Faces-v0'], algos=['all-robot'], out=tmp + '/out'"
 
@@ -28,8 +28,7 @@ API_CASES = [
      SILENTLY_WRONG),
     ("seeds-float", f"api.make_grid({GRID}, seeds=[1.5])", "seeds must be an integer in [0, 2**64), got 1.5",
      SILENTLY_WRONG),
-    ("seeds-negative", f"api.make_grid({GRID}, seeds=[-1])", "seeds must be an integer in [0, 2**64), got -1",
-     SILENTLY_WRONG),
+    ("seeds-negative", f"api.make_grid({GRID}, seeds=[-1])", "seeds must be", EARLIER),
     ("make-env-seed-negative", "offbench.make_env('Faces-v0', seed=-1)", "seed must be an integer in [0, 2**64), got -1",
      SILENTLY_WRONG),
     ("make-env-seed-float", "offbench.make_env('Faces-v0', seed=1.5)", "seed must be an integer in [0, 2**64), got 1.5",

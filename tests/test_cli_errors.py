@@ -85,8 +85,11 @@ RUN = ["run", "--num-traces", "1", "--trials", "1"]
 FACES = [*RUN, "--env", "Faces-v0", "--algo", "all-robot"]
 LIDAR = [*RUN, "--env", "Lidar-v0", "--algo", "all-robot", "--env-opt", "horizon=4"]
 VIDEO = ["traces", "build-video", "{tmp}/video/square.avi"]
+# Without --quiet: the builder's progress ("analysing CLIP") says whether a model ran.
 VIDEO_SMALL = ["--horizon", "3", "--segment", "1,3", "--block", "3", "--guard", "0", "--train", "2", "--val", "1",
-               "--test", "1", "--quiet"]
+               "--test", "1"]
+#: What a command prints on stdout once work has started: a clip analysed, a run that ran.
+WORK_MARKERS = ("analysing ", "finished in ")
 
 
 def _net(spec: str) -> list[str]:
@@ -99,6 +102,8 @@ INTERNAL = "an internal error on valid input"
 HANG = "a hang"
 UNCLEAR = "an unclear one-liner"
 SMALLER = "smaller"
+#: Cases that were answered well before these surfaces were hardened (kept as guards).
+EARLIER = "earlier cases"
 #: The defect classes, in the order the benchmark's table lists them.
 CLASS_ORDER = (SILENTLY_WRONG, FAILED_LATE, INTERNAL, HANG, UNCLEAR, SMALLER)
 
@@ -178,7 +183,7 @@ NEW_CASES = [
      "labels.csv, line 3: column 'speed' must be a number of m/s >= 0, got '-3'", UNCLEAR),
     ("lidar-labels-missing-cloud", [*LIDAR, "--env-opt", "scans={tmp}/lidar_missing_cloud"],
      "labels.csv, line 3: point cloud 'nope.npy' not found", UNCLEAR),
-    ("lidar-scan-table-empty", [*LIDAR, "--env-opt", "scans={tmp}/empty_scans.csv"], "empty_scans.csv", UNCLEAR),
+    ("lidar-scan-table-empty", [*LIDAR, "--env-opt", "scans={tmp}/empty_scans.csv"], "empty_scans.csv", EARLIER),
     ("video-labels-empty", [*VIDEO, "--labels", "{tmp}/video/labels_empty.csv", "--out", "{tmp}/video/b.parquet",
                             *VIDEO_SMALL], "labels_empty.csv is empty", UNCLEAR),
     ("video-labels-bad-line", [*VIDEO, "--labels", "{tmp}/video/labels_bad.csv", "--out", "{tmp}/video/b.parquet",
@@ -216,20 +221,29 @@ GRIDS = {
 
 DRIVER = textwrap.dedent(
     """
-    import contextlib, io, json, os, sys, traceback
+    import contextlib, io, json, os, sys, tempfile, traceback
     from offbench.cli import main
 
     cases = json.loads(sys.argv[1])
     os.chdir(sys.argv[2])
     results = {}
     for name, args in cases:
-        err = io.StringIO()
-        try:
-            with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-                rc = main(args)
-        except BaseException:
-            rc, err = "escaped", io.StringIO(traceback.format_exc())
-        results[name] = [rc, err.getvalue()]
+        err, out = io.StringIO(), io.StringIO()
+        # What native code (FFmpeg inside OpenCV) prints on descriptor 2 counts as stderr too.
+        with tempfile.TemporaryFile() as native:
+            saved = os.dup(2)
+            os.dup2(native.fileno(), 2)
+            try:
+                with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
+                    rc = main(args)
+            except BaseException:
+                rc, err = "escaped", io.StringIO(traceback.format_exc())
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+            native.seek(0)
+            printed = native.read().decode("utf-8", "replace")
+        results[name] = [rc, printed + err.getvalue(), out.getvalue()]
     print(json.dumps(results))
     """
 )
@@ -365,13 +379,14 @@ def test_bad_input_gives_one_line_and_exit_2(outcomes, name, args, fragment):
     if not have(NEEDS.get(name, "json")):
         pytest.skip(f"needs {NEEDS[name]}")
     tmp, results = outcomes
-    rc, stderr = results[name]
+    rc, stderr, stdout = results[name]
     lines = stderr.strip().splitlines()
     assert "Traceback" not in stderr, stderr
     assert rc == 2, (rc, stderr)
     assert len(lines) == 1 and lines[0].startswith("offbench: error:"), stderr
     assert fragment in lines[0], lines[0]
-    # Nothing was written: no results directory for a refused run.
+    # Refused before any work: no cell ran, no clip was analysed, nothing was written.
+    assert not any(marker in stdout for marker in WORK_MARKERS), stdout[-2000:]
     assert not (tmp / "out" / name).exists()
     if name.startswith("video-"):
         assert not (tmp / "video" / "b.parquet").exists()
@@ -384,6 +399,6 @@ def test_valid_input_of_the_newer_surfaces_runs(tmp_path):
     cases = [(name, case_arguments(args, tmp_path, fills, name)) for name, args, _ in SOUND_CASES]
     results = run_cases(cases, tmp_path)
     for name, _ in cases:
-        rc, stderr = results[name]
+        rc, stderr, _ = results[name]
         assert rc == 0 and "Traceback" not in stderr, (name, rc, stderr[-2000:])
         assert list((tmp_path / "out" / name).glob("*__all-robot__seed0*/run.json")), name
