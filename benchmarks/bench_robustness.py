@@ -227,9 +227,10 @@ def main() -> None:
     for case in cases:
         verdicts = [runs[n][case["id"]][0] for n in names]
         print(f"{case['id']:<34} {case['class']:<42} " + " ".join(f"{v:<28}" for v in verdicts), flush=True)
-        last = runs[names[-1]][case["id"]][1]
-        if last:
-            print(f"{'':<34} {last}")
+        for n in names:  # what each run said, when it said something
+            last = runs[n][case["id"]][1]
+            if last:
+                print(f"{'':<34} {n + ':':<8} {last}")
     print()
     print(f"{'defect class':<44} {'cases':>5}  " + "  ".join(f"{'handled ' + n:>16}" for n in names))
     classes = sorted({c["class"] for c in cases}, key=lambda k: order.index(k) if k in order else len(order))

@@ -83,9 +83,10 @@ def _default_workers(scans: int) -> int:
 
 
 #: Most scans a simulated scan table may hold (drives of every split times ``drive_steps``):
-#: about 57 times the default's 17,600. Each scan is a row of about 1 KB and some 5 ms of ray
-#: casting, so this is 1 GB and 1.5 hours on two cores; a larger request (``drive_steps=10**9``)
-#: would run for days, then exhaust memory.
+#: about 57 times the default's 17,600. Each scan takes some 11 ms of ray casting and features
+#: (measured on a busy 2-core host) and a row of about 250 bytes, so this is 3 CPU-hours (1.5 h
+#: on two cores) and a quarter of a gigabyte; a larger request (``drive_steps=10**9``) would run
+#: for years, then exhaust memory.
 MAX_SIMULATED_SCANS = 1_000_000
 
 
@@ -131,7 +132,7 @@ class LidarDataConfig:
         if scans > MAX_SIMULATED_SCANS:
             raise ValueError(
                 f"drives x drive_steps ask for {scans:,} simulated scans, more than {MAX_SIMULATED_SCANS:,} "
-                "(about 1 KB of scan table each and 5 ms of ray casting: 1 GB and 1.5 hours on two cores)"
+                "(each takes some 11 ms of ray casting: a million is 3 CPU-hours)"
             )
 
     def drive_set(self) -> DriveSet:

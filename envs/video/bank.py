@@ -49,9 +49,9 @@ __all__ = [
 ]
 
 #: Most steps (traces x horizon, every split together) a built bank may hold: fifty times the
-#: default bank's 40,000. The bank is a table of one row per step, about 300 bytes each in memory
-#: while it is cut and written, so this is about 0.6 GB; a larger request would exhaust memory
-#: after every frame has been analysed.
+#: default bank's 40,000. Cutting and writing a bank peaks at about 350 bytes per step (measured:
+#: 161,600 steps, 55 MB), so this is about 0.7 GB; a larger request would exhaust memory after
+#: every frame has been analysed.
 MAX_BANK_STEPS = 2_000_000
 
 #: The input features phi(x_t), in observation order.
@@ -128,7 +128,7 @@ class TraceCutting:
         if steps > MAX_BANK_STEPS:
             raise ValueError(
                 f"{sum(self.split_sizes().values()):,} traces of {self.horizon:,} steps are {steps:,} steps, more than "
-                f"the {MAX_BANK_STEPS:,} a bank may hold (one row per step, about 300 bytes each in memory)"
+                f"the {MAX_BANK_STEPS:,} a bank may hold (about 350 bytes each in memory)"
             )
 
 
