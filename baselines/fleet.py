@@ -1,0 +1,76 @@
+"""Fleet policies: a single-robot heuristic run by every robot, and a coordinated one.
+
+A fleet policy reads ``("agents", "observation")`` and ``("agents", "action_mask")`` of a
+:class:`~offbench.envs.fleet.env.FleetEnv` (``[num_envs, robots, ...]``) and writes
+``("agents", "action")``. The fleet env's observation holds the single-robot env's entries under
+the same names (plus ``robot_index`` and ``others_uploading``), so every heuristic of
+:mod:`offbench.baselines.heuristics` and :mod:`offbench.baselines.link_policies` runs unchanged on
+each robot's row (:class:`PerRobot`).
+
+:class:`StaggeredPolicy` coordinates without talking: robot ``i`` of ``N`` may send a keyframe
+only at the steps ``t`` with ``t mod N == i`` (when its link is free and the budget's even pace
+allows it), so that the fleet's uploads start one robot at a time instead of colliding; between
+keyframes it holds its cloud answer (the robot's before the first one).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from offbench.baselines.heuristics import QUERY_CLOUD, QUERY_ROBOT, REUSE_CLOUD, HeuristicPolicy
+from offbench.envs.fleet.env import FLEET_GROUP
+
+__all__ = ["PerRobot", "StaggeredPolicy"]
+
+
+class PerRobot(TensorDictModuleBase):
+    """Every robot of the fleet runs ``policy`` on its own observation and mask.
+
+    Args:
+        policy: a single-robot :class:`~offbench.baselines.heuristics.HeuristicPolicy` built on the
+            fleet env (its ``act`` takes ``[..., n_obs]`` observations, here ``[num_envs, robots, n_obs]``).
+    """
+
+    in_keys = [(FLEET_GROUP, "observation"), (FLEET_GROUP, "action_mask")]
+    out_keys = [(FLEET_GROUP, "action")]
+
+    def __init__(self, policy: HeuristicPolicy) -> None:
+        super().__init__()
+        if not isinstance(policy, HeuristicPolicy):
+            raise TypeError(f"PerRobot runs a HeuristicPolicy on each robot, got {type(policy).__name__}")
+        self.policy = policy
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get((FLEET_GROUP, "observation"))
+        mask = tensordict.get((FLEET_GROUP, "action_mask"))
+        action = self.policy.act(obs, mask)
+        # A masked action is a bug of the policy: stop rather than let the env convert it.
+        if not bool(mask.gather(-1, action.unsqueeze(-1)).all()):
+            raise RuntimeError(f"{type(self.policy).__name__} chose a masked action for a robot of the fleet")
+        tensordict.set((FLEET_GROUP, "action"), action)
+        return tensordict
+
+
+class StaggeredPolicy(HeuristicPolicy):
+    """Robot ``i`` sends keyframes only at the steps ``t mod N == i``; run it with :class:`PerRobot`.
+
+    Args:
+        env: the fleet env (for ``robots``, the names and the horizon).
+    """
+
+    def __init__(self, env: Any) -> None:
+        super().__init__(env)
+        self.robots = int(env.robots)
+
+    def act(self, obs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        t, budget, used = self.counts(obs)
+        robot = torch.round(self.col(obs, "robot_index") * max(self.robots - 1, 1))
+        turn = torch.remainder(t, self.robots) == robot
+        on_pace = used * self.horizon <= t * budget
+        send = mask[..., QUERY_CLOUD] & turn & on_pace
+        hold = torch.where(mask[..., REUSE_CLOUD], REUSE_CLOUD, QUERY_ROBOT)
+        return torch.where(send, QUERY_CLOUD, hold)
