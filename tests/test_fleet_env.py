@@ -229,3 +229,22 @@ def test_same_schedule_same_returns_and_robot_features() -> None:
         return total
 
     assert torch.equal(play(), play())
+
+
+#: Tiny LIDAR drives (as tests/test_lidar_env.py's): the fleet helper on real scans, built in seconds.
+TINY_LIDAR = {"drives": {"fit": 3, "train": 1, "val": 1, "test": 1}, "drive_steps": 60, "horizon": 20, "eval_stride": 20}
+
+
+def test_the_lidar_fleet_uses_the_shared_scenario_traces_and_the_cellular_uplink() -> None:
+    from offbench.envs.fleet import LIDAR_FLEET_ID, make_lidar_fleet
+    from offbench.envs.lidar.scenario import make_lidar
+
+    fleet = make_lidar_fleet(3, num_envs=2, split="test", **TINY_LIDAR)
+    single = make_lidar(split="test", env_id="Lidar-Shared-v0", **TINY_LIDAR)
+    assert fleet.env_id == LIDAR_FLEET_ID and fleet.robots == 3 and fleet.horizon == 20
+    assert torch.equal(fleet.bank.payload_bytes, single.bank.payload_bytes)
+    assert fleet.link.name == "cellular" and fleet.link.loss is not None
+    assert fleet.link.timeout_steps == single.link.timeout_steps and fleet.link.overhead == single.link.overhead
+    check_env_specs(fleet)
+    with pytest.raises(ValueError, match="2 to 16 robots"):
+        make_lidar_fleet(1, **TINY_LIDAR)

@@ -9,6 +9,9 @@
 * ``oracle_time[<env>]``: :func:`~offbench.baselines.oracle_dp.solve_oracle` on the whole
   evaluation protocol (2,000 episodes), divided by the time of
   :class:`~.reference.BackwardInductionReference`. Lower is better.
+* ``env_speed[Lidar-Fleet-v0]``: robot-steps/s of the LIDAR fleet (1,024 fleets of 4 robots on one
+  cellular uplink each, random valid actions) over the same reference at 4,096 slots. Higher is
+  better.
 * ``cli_time[Faces-v0]``: ``offbench run`` of every baseline plus the oracle on Faces-v0, on a
   smaller protocol than the paper's (20 test traces x 5 budget fractions x 1 trial = 100
   episodes, so that three rounds fit in CI), divided by the time of a bare interpreter that imports
@@ -63,6 +66,44 @@ CLI_ENV = "Faces-v0"
 SPEED_TOLERANCE = Tolerance(relative=0.5)
 CLI_TOLERANCE = Tolerance(relative=0.5)
 
+
+
+#: Robots per fleet of the fleet benchmark: NUM_ENVS robot slots in NUM_ENVS // FLEET_ROBOTS fleets.
+FLEET_ROBOTS = 4
+
+
+def test_fleet_speed(benchmark) -> None:
+    """Robot-steps/s of the LIDAR fleet (1,024 fleets of 4, random valid actions) over the reference."""
+    from offbench.baselines.fleet import PerRobot
+    from offbench.envs.fleet import FLEET_GROUP, make_lidar_fleet
+
+    benchmark.group = "env steps"
+    env = make_lidar_fleet(FLEET_ROBOTS, num_envs=NUM_ENVS // FLEET_ROBOTS, seed=0, split="train")
+    policy = PerRobot(RandomPolicy(env, seed=0))
+    reference = EnvStepReference(NUM_ENVS)
+    paired = time_against_reference(
+        benchmark,
+        lambda: env.rollout(ENV_STEPS, policy, break_when_any_done=False),
+        lambda: reference.run(ENV_STEPS),
+        rounds=ROUNDS,
+    )
+    rollout = paired.result
+    assert rollout.batch_size == torch.Size([NUM_ENVS // FLEET_ROBOTS, ENV_STEPS])
+    taken = rollout[FLEET_GROUP, "action_mask"].gather(-1, rollout[FLEET_GROUP, "action"].unsqueeze(-1))
+    assert bool(taken.all())
+    steps = NUM_ENVS * ENV_STEPS
+    detail = paired.detail()
+    detail.update(
+        robot_steps_per_cpu_s=round(steps / paired.subject.best_cpu),
+        robot_steps_per_s=round(steps / paired.subject.best_wall),
+        fleets=NUM_ENVS // FLEET_ROBOTS, robots=FLEET_ROBOTS, steps_per_round=ENV_STEPS,
+        figure=f"{steps / paired.subject.best_wall:,.0f} robot-steps/s ({steps / paired.subject.best_cpu:,.0f} per CPU-s)",
+    )
+    record(benchmark, Measurement(
+        name="env_speed[Lidar-Fleet-v0]", group="env", value=round(1.0 / paired.time_ratio(), 4),
+        direction="higher", unit="robot-steps/s over reference steps/s", tolerance=SPEED_TOLERANCE,
+        reference=ENV_REFERENCE, detail=detail,
+    ))
 
 @pytest.mark.parametrize("env_id", env_registry.ids())
 def test_env_speed(benchmark, env_id: str) -> None:
