@@ -1,0 +1,218 @@
+"""An upper bound on a fleet's hindsight optimum: each robot relaxed, priced per byte of the uplink.
+
+The fleet's joint hindsight optimum couples every robot through the shared uplink and is out of
+reach beyond tiny fleets. This module bounds it from above by a Lagrangian relaxation whose every
+step keeps the bound valid (docs/dynamics.md, "A bound on the fleet's optimum", gives the argument):
+
+1. **Each robot alone on the whole uplink.** A robot's upload is never served faster than the whole
+   capacity, so in the fleet each of its requests ends its upload, arrives and frees its link no
+   earlier than it would alone (:func:`alone_plans`: the capacity of the fleet's key, the robot's
+   own loss channel).
+2. **Answers may enter the cache late.** An earlier answer is not always worth more (a later one
+   leaves the older answer in the cache for steps where the older one is right; see
+   tests/test_fleet_bound.py), so in the relaxed problem a delivered answer enters the robot's
+   cloud cache at any step the robot chooses from its arrival alone until it sends its next
+   request, or never. Every fleet trajectory of the robot is then a trajectory of its relaxed
+   problem with the same rewards (its real arrivals are among the allowed entry steps).
+3. **A price per byte.** In the fleet, the answers that enter caches before ``T`` were uploaded
+   before ``T``, so their wire bytes sum to at most ``C``, the bytes the uplink carries in the
+   episode. For any price ``lambda >= 0``,
+   ``OPT <= sum_i max_relaxed (R_i - lambda W_i) + lambda C``, with ``W_i`` the wire bytes of
+   robot ``i``'s answers that entered its cache. :func:`fleet_bound` takes the smallest such value
+   over a grid of prices (any price gives a valid bound, so no exact minimisation is needed).
+
+The relaxed robot's problem is solved exactly by backward induction (:func:`relaxed_values`) over
+the state (budget left, robot cache, cloud cache, pending request), for every budget at once.
+Zero-one loss and the paper protocol only (the losses of a cache then depend on its class alone).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from offbench.envs.fleet.env import FleetEnv
+from offbench.envs.fleet.link import FleetLink
+from offbench.envs.links.link import ARRIVAL_TOLERANCE
+from offbench.envs.rewards import RewardModel
+
+__all__ = ["AlonePlans", "alone_plans", "relaxed_values", "fleet_bound", "FleetBound", "PRICE_GRID"]
+
+#: Prices tried, as fractions of the price at which no answer is worth its bytes (plus zero).
+PRICE_GRID = (0.0, *(2.0 ** -k for k in range(20, -1, -1)))
+
+
+@dataclass(frozen=True)
+class AlonePlans:
+    """What each robot's requests would do alone on the whole uplink: ``[F, N, T]`` each.
+
+    ``arrival`` is the step its answer is in the cache from (``T`` or later: never within the
+    episode), ``free_at`` the step its link takes the next request, ``lost`` whether it is lost,
+    ``wire`` its wire bytes.
+    """
+
+    arrival: torch.Tensor
+    free_at: torch.Tensor
+    lost: torch.Tensor
+    wire: torch.Tensor
+
+
+def alone_plans(link: FleetLink, fleet_keys: torch.Tensor, payload: torch.Tensor) -> AlonePlans:
+    """Each robot's plan alone on the fleet's uplink (the capacity of the fleet's key, its own losses).
+
+    Args:
+        link: the fleet's link.
+        fleet_keys: ``[F]`` the fleets' link keys.
+        payload: ``[F, N, T]`` payload bytes of a request each robot would send at each step.
+    """
+    F, N, T = payload.shape
+    per_step = link.bytes_per_step(fleet_keys, T)  # [F, T]
+    share = per_step / (1e6 / 8.0 * link.step_seconds)  # back to Mbit/s for upload_end_steps
+    wire = payload.to(torch.float64) * link.overhead
+    end = link.single.upload_end_steps(
+        share.repeat_interleave(N, dim=0), wire.reshape(F * N, T)
+    ).reshape(F, N, T)
+    t = torch.arange(T, dtype=torch.int64)
+    finite = torch.isfinite(end)
+    ready = torch.where(finite, end + link.latency_steps, float(T))
+    arrival = torch.where(finite, torch.ceil(ready - ARRIVAL_TOLERANCE), float(T)).to(torch.int64)
+    arrival = torch.maximum(arrival.clamp(max=T), t)
+    upload_done = torch.where(finite, torch.ceil(end - ARRIVAL_TOLERANCE), float(T)).to(torch.int64).clamp(max=T)
+    lost = link.lost(fleet_keys, N, T)
+    free_delivered = torch.maximum(arrival, t + 1)
+    free_lost = torch.maximum(torch.maximum(t + link.timeout_steps, upload_done), t + 1)
+    return AlonePlans(arrival=arrival, free_at=torch.where(lost, free_lost, free_delivered), lost=lost, wire=wire)
+
+
+def relaxed_values(
+    label: torch.Tensor,
+    robot_pred: torch.Tensor,
+    cloud_pred: torch.Tensor,
+    arrival: torch.Tensor,
+    free_at: torch.Tensor,
+    lost: torch.Tensor,
+    wire: torch.Tensor,
+    num_classes: int,
+    reward: RewardModel,
+    price: torch.Tensor | float = 0.0,
+    max_budget: int | None = None,
+) -> torch.Tensor:
+    """``[E, B + 1]``: the relaxed robot's best ``R - price * W`` with ``b`` cloud queries, ``b = 0..B``.
+
+    Args:
+        label, robot_pred, cloud_pred: ``[E, T]`` int64 traces.
+        arrival, free_at, lost, wire: ``[E, T]`` the robot's plan alone (:func:`alone_plans`).
+        num_classes: ``K``.
+        reward: the reward model (zero-one loss).
+        price: price per wire byte of an answer entered, a number or ``[E]``.
+        max_budget: ``B`` (default ``T``).
+
+    Raises:
+        ValueError: for a loss other than zero-one.
+    """
+    if reward.loss != "zero-one":
+        raise ValueError(f"the fleet bound supports the zero-one loss only, not {reward.loss!r}")
+    E, T = label.shape
+    B = T if max_budget is None else int(max_budget)
+    K1 = num_classes + 1
+    P = T + 1  # pending: 0 none, 1 + tau a request sent at step tau
+    alpha = float(reward.alpha)
+    pen = [float(x) for x in reward.action_penalty()]
+    price = torch.as_tensor(price, dtype=torch.float64).expand(E).clone()
+    neg = -math.inf
+    values = torch.arange(K1)  # cache value v: 0 empty, 1 + k class k
+    # loss[e, v, t] of outputting cache value v at step t (an empty cache is wrong).
+    loss = ((values[None, :, None] - 1) != label[:, None, :]).to(torch.float64)
+    r_now = robot_pred + 1
+    c_now = cloud_pred + 1
+    charge = price[:, None] * wire.to(torch.float64)  # [E, T]
+    V = torch.zeros(E, B + 1, K1, K1, P, dtype=torch.float64)
+    taus = torch.arange(T)
+    b_ok = (torch.arange(B + 1) >= 1).view(1, B + 1, 1, 1, 1)
+    r_ok = (values >= 1).view(1, 1, K1, 1, 1)
+    c_ok = (values >= 1).view(1, 1, 1, K1, 1)
+    rows = torch.arange(E)
+    for t in range(T - 1, -1, -1):
+        Vn = V
+        lt = loss[:, :, t]  # [E, K1]
+        a0 = torch.where(r_ok, -alpha * lt.view(E, 1, K1, 1, 1) - pen[0] + Vn, neg)
+        a1 = torch.where(c_ok, -alpha * lt.view(E, 1, 1, K1, 1) - pen[1] + Vn, neg)
+        r_idx = r_now[:, t].view(E, 1, 1, 1, 1).expand(E, B + 1, 1, K1, P)
+        a2 = -alpha * lt[rows, r_now[:, t]].view(E, 1, 1, 1, 1) - pen[2] + Vn.gather(2, r_idx)
+        # a3: a new request; whatever was pending is replaced. Values for budget b use Vn at b - 1.
+        shifted = torch.cat([torch.full_like(Vn[:, :1], neg), Vn[:, :-1]], dim=1)  # [E, B+1, K1, K1, P]
+        keep = -alpha * lt.view(E, 1, 1, K1) - pen[3] + shifted[..., 1 + t]  # [E, B+1, K1, K1]
+        now = (~lost[:, t]) & (arrival[:, t] == t)
+        c_new = c_now[:, t]
+        enter = (-alpha * lt[rows, c_new] - pen[3] - charge[:, t]).view(E, 1, 1) + shifted[rows, :, :, c_new, 0]
+        best3 = torch.where(now.view(E, 1, 1, 1), torch.maximum(keep, enter.unsqueeze(-1)), keep)
+        # The link takes a request with nothing pending, or once the pending one's link is free.
+        sent = taus < t
+        free_p = torch.cat([torch.ones(E, 1, dtype=torch.bool), sent & (t >= free_at)], dim=1)  # [E, P]
+        a3 = torch.where(b_ok & free_p.view(E, 1, 1, 1, P), best3.unsqueeze(-1), neg)
+        W = torch.maximum(torch.maximum(a0, a1), torch.maximum(a2, a3))
+        # Entry, at the start of step t: a delivered answer that has arrived may enter (or wait).
+        arrived = sent & ~lost & (arrival <= t)  # [E, T]
+        c_idx = c_now.view(E, 1, 1, 1, T).expand(E, B + 1, K1, 1, T)
+        entered = W[..., :1].expand(E, B + 1, K1, K1, T).gather(3, c_idx)
+        entered = entered.expand(E, B + 1, K1, K1, T) - charge.view(E, 1, 1, 1, T)
+        pending = W[..., 1:]
+        pending = torch.where(arrived.view(E, 1, 1, 1, T), torch.maximum(pending, entered), pending)
+        # A lost request stops being pending once its link is free again.
+        timed_out = sent & lost & (t >= free_at)
+        pending = torch.where(timed_out.view(E, 1, 1, 1, T), W[..., :1], pending)
+        V = torch.cat([W[..., :1], pending], dim=-1)
+    return V[:, :, 0, 0, 0]
+
+
+@dataclass(frozen=True)
+class FleetBound:
+    """The bound of each fleet episode (``[F]``), the price that gave it, and the price-0 bound."""
+
+    bound: torch.Tensor
+    price: torch.Tensor
+    decoupled: torch.Tensor
+
+
+def fleet_bound(env: FleetEnv, rows: torch.Tensor, budgets: torch.Tensor, link_keys: torch.Tensor,
+                prices: tuple[float, ...] = PRICE_GRID) -> FleetBound:
+    """Upper bounds on the hindsight optimum of fleet episodes (the sum of the robots' returns).
+
+    Args:
+        env: the fleet env (its bank, link, reward and horizon).
+        rows: ``[F, N]`` bank rows of each robot.
+        budgets: ``[F, N]`` (or ``[F]``) cloud queries allowed.
+        link_keys: ``[F]`` the fleets' link keys.
+        prices: fractions of ``alpha * T / (smallest wire bytes)`` to try (0 included: the
+            decoupled relaxation).
+    """
+    rows = torch.as_tensor(rows, dtype=torch.int64)
+    F, N = rows.shape
+    T = env.horizon
+    budgets = torch.as_tensor(budgets, dtype=torch.int64)
+    budgets = budgets[:, None].expand(F, N) if budgets.ndim == 1 else budgets
+    bank = env.bank
+    payload = env._payload.reshape(bank.num_traces, T)[rows]  # [F, N, T]
+    plans = alone_plans(env.link, torch.as_tensor(link_keys, dtype=torch.int64), payload)
+    capacity = env.link.bytes_per_step(torch.as_tensor(link_keys, dtype=torch.int64), T).sum(1)  # [F]
+    flat = {name: getattr(plans, name).reshape(F * N, T) for name in ("arrival", "free_at", "lost", "wire")}
+    traces = {name: getattr(bank, name)[rows.reshape(-1)] for name in ("label", "robot_pred", "cloud_pred")}
+    top = float(env.reward_model.alpha) * T / max(float(flat["wire"].min()), 1.0)
+    best = torch.full((F,), math.inf, dtype=torch.float64)
+    best_price = torch.zeros(F, dtype=torch.float64)
+    decoupled = None
+    for fraction in prices:
+        price = fraction * top
+        values = relaxed_values(
+            traces["label"], traces["robot_pred"], traces["cloud_pred"], flat["arrival"], flat["free_at"],
+            flat["lost"], flat["wire"], bank.num_classes, env.reward_model, price, int(budgets.max()),
+        )
+        mine = values.gather(1, budgets.reshape(-1, 1)).reshape(F, N).sum(1) + price * capacity
+        if fraction == 0.0:
+            decoupled = mine
+        better = mine < best
+        best = torch.where(better, mine, best)
+        best_price = torch.where(better, price, best_price)
+    return FleetBound(bound=best, price=best_price, decoupled=decoupled if decoupled is not None else best)
