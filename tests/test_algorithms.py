@@ -7,11 +7,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import subprocess
 import sys
 import tomllib
 import typing
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -641,3 +643,28 @@ def test_config_precedence_defaults_env_preset_user():
     assert resolve_algo_config(entry, {"preset": "paper", "lr": 4.0}, "Faces-v0") == {"lr": 4.0, "frames": 20, "preset": "paper"}
     with pytest.raises(ValueError, match="has no option"):
         resolve_algo_config(entry, {"learning_rate": 1.0}, "Faces-v0")
+
+
+def _override_values(text: str) -> dict:
+    """The settings of an override cell, ``k = v, k = v`` (TOML values), as a dict."""
+    return tomllib.loads("\n".join(part.strip() for part in re.split(r",\s*(?=[a-z_]+ = )", text)))
+
+
+def test_every_per_env_override_names_its_study_in_docs():
+    """Each [env."<id>"] table of algorithms/configs/*.toml has its row in docs/algorithms.md's table
+    "Per-env overrides and the studies that chose them", with the same values."""
+    root = resources.files("offbench.algorithms") / "configs"
+    docs = (Path(__file__).resolve().parents[1] / "docs" / "algorithms.md").read_text()
+    section = docs.split("### Per-env overrides and the studies that chose them", 1)[1].split("\n## ", 1)[0]
+    rows = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 3 and cells[0] not in ("learner", "---"):
+            rows[(cells[0], cells[1])] = cells[2]
+    for path in sorted(root.iterdir()):
+        if not path.name.endswith(".toml"):
+            continue
+        learner = path.name[: -len(".toml")]
+        for env_id, table in tomllib.loads(path.read_text()).get("env", {}).items():
+            assert (learner, env_id) in rows, f"{learner} on {env_id}: no row in docs/algorithms.md's override table"
+            assert _override_values(rows[(learner, env_id)]) == table, (learner, env_id)
