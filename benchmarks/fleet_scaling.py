@@ -58,8 +58,8 @@ def main() -> None:
         threshold = max([i * 0.05 for i in range(11)], key=lambda h: score(val, v_eps, lambda e: OnChangePolicy(e, h)))
         makers = {
             "all-robot": AllRobotPolicy, "stream": StreamPolicy, "budget-aware": BudgetAwarePolicy,
-            f"periodic (period {period} on val)": lambda e: PeriodicPolicy(e, period),
-            f"on-change (threshold {threshold:.2f} on val)": lambda e: OnChangePolicy(e, threshold),
+            f"periodic (period {period} on val)": lambda e, p=period: PeriodicPolicy(e, p),
+            f"on-change (threshold {threshold:.2f} on val)": lambda e, h=threshold: OnChangePolicy(e, h),
             "staggered": StaggeredPolicy,
         }
         for name, make in makers.items():

@@ -28,7 +28,9 @@ from offbench.envs.links.interface import LOST, InstantLink, Link, LinkPlan, Lin
 from offbench.envs.rewards import NO_PREDICTION, RewardModel, reward_preset
 from offbench.envs.traces import TraceBank
 
-__all__ = ["OffloadEnv", "PROTOCOLS", "budget_from_fraction", "DEFAULT_BUDGET_FRACS"]
+__all__ = [
+    "OffloadEnv", "PROTOCOLS", "budget_from_fraction", "DEFAULT_BUDGET_FRACS", "observation_names", "observation_index",
+]
 
 PROTOCOLS = ("paper", "staged")
 
@@ -59,6 +61,35 @@ def budget_from_fraction(frac: float | torch.Tensor, horizon: int) -> int | torc
     if not 0.0 < float(frac) <= 1.0:
         raise ValueError(f"budget fraction {frac} is outside (0, 1]")
     return int(round(float(frac) * horizon))
+
+
+def observation_names(bank: TraceBank, *, staged: bool, pending: bool) -> tuple[str, ...]:
+    """The observation layout of a robot replaying ``bank`` (docs/dynamics.md).
+
+    The bank's features, then per cache (robot, cloud) its label, confidence, distance (banks with
+    an embedding) and age, then the budget and time entries, the staged protocol's query flags, and
+    last (so that every other entry keeps its column whatever the link) the pending request's.
+    """
+    names = list(bank.feature_names)
+    for who in ("robot", "cloud"):
+        names += [f"{who}_label", f"{who}_conf"]
+        if bank.embedding is not None:
+            names.append(f"{who}_dist")
+        names.append(f"{who}_age")
+    names += ["budget_frac", "budget_left", "time_left"]
+    if staged:
+        names += ["robot_queried", "cloud_queried"]
+    if pending:
+        names += ["cloud_pending", "pending_age"]
+    return tuple(names)
+
+
+def observation_index(names: tuple[str, ...], name: str) -> int:
+    """Column of ``name`` in an observation layout ``names``, or a KeyError naming the layout."""
+    try:
+        return names.index(name)
+    except ValueError:
+        raise KeyError(f"{name!r} is not in this env's observation {names}") from None
 
 
 class OffloadEnv(EnvBase):
@@ -163,26 +194,11 @@ class OffloadEnv(EnvBase):
 
     # ------------------------------------------------------------------ specs
     def _observation_names(self) -> tuple[str, ...]:
-        names = list(self.bank.feature_names)
-        for who in ("robot", "cloud"):
-            names += [f"{who}_label", f"{who}_conf"]
-            if self._dist is not None:
-                names.append(f"{who}_dist")
-            names.append(f"{who}_age")
-        names += ["budget_frac", "budget_left", "time_left"]
-        if self.staged:
-            names += ["robot_queried", "cloud_queried"]
-        if not self.instant_link:
-            # Last, so every other entry keeps its column whatever the link.
-            names += ["cloud_pending", "pending_age"]
-        return tuple(names)
+        return observation_names(self.bank, staged=self.staged, pending=not self.instant_link)
 
     def obs_index(self, name: str) -> int:
         """Column of a named entry of ``"observation"`` (see :attr:`observation_names`)."""
-        try:
-            return self.observation_names.index(name)
-        except ValueError:
-            raise KeyError(f"{name!r} is not in this env's observation {self.observation_names}") from None
+        return observation_index(self.observation_names, name)
 
     def _make_specs(self) -> None:
         b = self.batch_size

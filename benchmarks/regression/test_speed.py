@@ -67,6 +67,52 @@ SPEED_TOLERANCE = Tolerance(relative=0.5)
 CLI_TOLERANCE = Tolerance(relative=0.5)
 
 
+def _record_rollout_speed(benchmark, env, policy, *, name: str, unit: str, group: tuple[str, ...] = (),
+                          detail: dict | None = None) -> None:
+    """Time ``env.rollout`` of ENV_STEPS steps against the reference step at NUM_ENVS slots; record it.
+
+    ``group`` is where the action and its mask sit (``("agents",)`` for a fleet); NUM_ENVS counts
+    decisions per step (robots, for a fleet).
+    """
+    reference = EnvStepReference(NUM_ENVS)
+    paired = time_against_reference(
+        benchmark,
+        lambda: env.rollout(ENV_STEPS, policy, break_when_any_done=False),
+        lambda: reference.run(ENV_STEPS),
+        rounds=ROUNDS,
+    )
+    rollout = paired.result
+    # The timed work is what it claims: every step of every slot, valid actions only.
+    assert rollout.batch_size == torch.Size([env.num_envs, ENV_STEPS])
+    taken = rollout[(*group, "action_mask")].gather(-1, rollout[(*group, "action")].unsqueeze(-1))
+    assert bool(taken.all()) and taken.numel() == NUM_ENVS * ENV_STEPS
+    steps = NUM_ENVS * ENV_STEPS
+    info = paired.detail()
+    info.update(
+        env_steps_per_cpu_s=round(steps / paired.subject.best_cpu),
+        env_steps_per_s=round(steps / paired.subject.best_wall),
+        reference_steps_per_cpu_s=round(steps / paired.reference.best_cpu),
+        num_envs=env.num_envs,
+        steps_per_round=ENV_STEPS,
+        figure=f"{steps / paired.subject.best_wall:,.0f} {'robot-' if group else ''}steps/s "
+               f"({steps / paired.subject.best_cpu:,.0f} per CPU-s)",
+        **(detail or {}),
+    )
+    record(benchmark, Measurement(
+        name=name, group="env", value=round(1.0 / paired.time_ratio(), 4), direction="higher", unit=unit,
+        tolerance=SPEED_TOLERANCE, reference=ENV_REFERENCE, detail=info,
+    ))
+
+
+@pytest.mark.parametrize("env_id", env_registry.ids())
+def test_env_speed(benchmark, env_id: str) -> None:
+    """Env steps/s with random valid actions, as a multiple of the raw-torch step's speed."""
+    benchmark.group = "env steps"
+    # Built outside the timed part: a scenario may generate its data the first time.
+    env = offbench.make_env(env_id, num_envs=NUM_ENVS, seed=0, split="train")
+    _record_rollout_speed(benchmark, env, RandomPolicy(env, seed=0), name=f"env_speed[{env_id}]",
+                          unit="env steps/s over reference steps/s")
+
 
 #: Robots per fleet of the fleet benchmark: NUM_ENVS robot slots in NUM_ENVS // FLEET_ROBOTS fleets.
 FLEET_ROBOTS = 4
@@ -79,66 +125,9 @@ def test_fleet_speed(benchmark) -> None:
 
     benchmark.group = "env steps"
     env = make_lidar_fleet(FLEET_ROBOTS, num_envs=NUM_ENVS // FLEET_ROBOTS, seed=0, split="train")
-    policy = PerRobot(RandomPolicy(env, seed=0))
-    reference = EnvStepReference(NUM_ENVS)
-    paired = time_against_reference(
-        benchmark,
-        lambda: env.rollout(ENV_STEPS, policy, break_when_any_done=False),
-        lambda: reference.run(ENV_STEPS),
-        rounds=ROUNDS,
-    )
-    rollout = paired.result
-    assert rollout.batch_size == torch.Size([NUM_ENVS // FLEET_ROBOTS, ENV_STEPS])
-    taken = rollout[FLEET_GROUP, "action_mask"].gather(-1, rollout[FLEET_GROUP, "action"].unsqueeze(-1))
-    assert bool(taken.all())
-    steps = NUM_ENVS * ENV_STEPS
-    detail = paired.detail()
-    detail.update(
-        robot_steps_per_cpu_s=round(steps / paired.subject.best_cpu),
-        robot_steps_per_s=round(steps / paired.subject.best_wall),
-        fleets=NUM_ENVS // FLEET_ROBOTS, robots=FLEET_ROBOTS, steps_per_round=ENV_STEPS,
-        figure=f"{steps / paired.subject.best_wall:,.0f} robot-steps/s ({steps / paired.subject.best_cpu:,.0f} per CPU-s)",
-    )
-    record(benchmark, Measurement(
-        name="env_speed[Lidar-Fleet-v0]", group="env", value=round(1.0 / paired.time_ratio(), 4),
-        direction="higher", unit="robot-steps/s over reference steps/s", tolerance=SPEED_TOLERANCE,
-        reference=ENV_REFERENCE, detail=detail,
-    ))
-
-@pytest.mark.parametrize("env_id", env_registry.ids())
-def test_env_speed(benchmark, env_id: str) -> None:
-    """Env steps/s with random valid actions, as a multiple of the raw-torch step's speed."""
-    benchmark.group = "env steps"
-    # Built outside the timed part: a scenario may generate its data the first time.
-    env = offbench.make_env(env_id, num_envs=NUM_ENVS, seed=0, split="train")
-    policy = RandomPolicy(env, seed=0)
-    reference = EnvStepReference(NUM_ENVS)
-    paired = time_against_reference(
-        benchmark,
-        lambda: env.rollout(ENV_STEPS, policy, break_when_any_done=False),
-        lambda: reference.run(ENV_STEPS),
-        rounds=ROUNDS,
-    )
-    rollout = paired.result
-    # The timed work is what it claims: every step of every slot, valid actions only.
-    assert rollout.batch_size == torch.Size([NUM_ENVS, ENV_STEPS])
-    taken = rollout["action_mask"].gather(-1, rollout["action"].unsqueeze(-1))
-    assert bool(taken.all())
-    steps = NUM_ENVS * ENV_STEPS
-    detail = paired.detail()
-    detail.update(
-        env_steps_per_cpu_s=round(steps / paired.subject.best_cpu),
-        env_steps_per_s=round(steps / paired.subject.best_wall),
-        reference_steps_per_cpu_s=round(steps / paired.reference.best_cpu),
-        num_envs=NUM_ENVS,
-        steps_per_round=ENV_STEPS,
-        figure=f"{steps / paired.subject.best_wall:,.0f} steps/s ({steps / paired.subject.best_cpu:,.0f} per CPU-s)",
-    )
-    record(benchmark, Measurement(
-        name=f"env_speed[{env_id}]", group="env", value=round(1.0 / paired.time_ratio(), 4),
-        direction="higher", unit="env steps/s over reference steps/s", tolerance=SPEED_TOLERANCE,
-        reference=ENV_REFERENCE, detail=detail,
-    ))
+    _record_rollout_speed(benchmark, env, PerRobot(RandomPolicy(env, seed=0)), name="env_speed[Lidar-Fleet-v0]",
+                          unit="robot-steps/s over reference steps/s", group=(FLEET_GROUP,),
+                          detail={"robots": FLEET_ROBOTS})
 
 
 @pytest.mark.parametrize("env_id", env_registry.ids())

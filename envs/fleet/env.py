@@ -27,7 +27,7 @@ from torchrl.envs import EnvBase
 
 from offbench.envs.budget import FixedBudget
 from offbench.envs.fleet.link import MAX_FLEET_ROBOTS, FleetLink, share_step
-from offbench.envs.offload import DEFAULT_BUDGET_FRACS, budget_from_fraction
+from offbench.envs.offload import DEFAULT_BUDGET_FRACS, budget_from_fraction, observation_index, observation_names
 from offbench.envs.rewards import NO_PREDICTION, RewardModel, reward_preset
 from offbench.envs.traces import TraceBank
 
@@ -132,23 +132,12 @@ class FleetEnv(EnvBase):
 
     # ------------------------------------------------------------------ specs
     def _observation_names(self) -> tuple[str, ...]:
-        names = list(self.bank.feature_names)
-        for who in ("robot", "cloud"):
-            names += [f"{who}_label", f"{who}_conf"]
-            if self._dist is not None:
-                names.append(f"{who}_dist")
-            names.append(f"{who}_age")
         # The single-robot env's names on a congested link, in its order, then the fleet's own.
-        names += ["budget_frac", "budget_left", "time_left", "cloud_pending", "pending_age"]
-        names += ["robot_index", "others_uploading"]
-        return tuple(names)
+        return (*observation_names(self.bank, staged=False, pending=True), "robot_index", "others_uploading")
 
     def obs_index(self, name: str) -> int:
         """Column of a named entry of ``("agents", "observation")``."""
-        try:
-            return self.observation_names.index(name)
-        except ValueError:
-            raise KeyError(f"{name!r} is not in this env's observation {self.observation_names}") from None
+        return observation_index(self.observation_names, name)
 
     def _make_specs(self) -> None:
         E, N, D = self.num_envs, self.robots, len(self.observation_names)
