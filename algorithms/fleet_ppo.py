@@ -33,6 +33,7 @@ from torchrl.modules import MaskedCategorical, MultiAgentMLP, ProbabilisticActor
 from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
 from offbench.algorithms.common import train_collector
+from offbench.baselines.fleet import fleet_returns
 from offbench.envs.fleet.env import FLEET_GROUP, FleetEnv
 
 __all__ = ["FleetPPOConfig", "fleet_actor_critic", "train_fleet_ppo", "fleet_returns"]
@@ -159,30 +160,3 @@ def train_fleet_ppo(env: FleetEnv, config: FleetPPOConfig) -> tuple[Probabilisti
     collector.shutdown()
     actor.fleet_ppo_config = asdict(config)
     return actor, history
-
-
-def fleet_returns(env: FleetEnv, policy: Any, rows: torch.Tensor, budgets: torch.Tensor,
-                  link_keys: torch.Tensor, *, greedy: bool = True) -> torch.Tensor:
-    """``[F, robots]`` returns of ``policy`` on the fleet episodes ``rows`` (``[F, robots]``).
-
-    The episodes play in waves of ``env.num_envs`` fleets; a learner's policy acts by its mode
-    (``greedy``) unless told otherwise.
-    """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    F = rows.shape[0]
-    env.set_schedule(rows, budgets, link_keys=link_keys)
-    totals = torch.zeros(F, env.robots, dtype=torch.float64)
-    waves = -(-F // env.num_envs)
-    mode = ExplorationType.MODE if greedy else ExplorationType.RANDOM
-    with torch.no_grad(), set_exploration_type(mode):
-        for _ in range(waves):
-            td = env.reset()
-            episode = td.get("episode").clone()
-            for _ in range(env.horizon):
-                td = env.step(policy(td))["next"]
-                reward = td.get(_REWARD).squeeze(-1).to(torch.float64)
-                live = episode >= 0
-                totals.index_add_(0, episode[live], reward[live])
-    env.clear_schedule()
-    return totals

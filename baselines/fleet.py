@@ -22,9 +22,9 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from offbench.baselines.heuristics import QUERY_CLOUD, QUERY_ROBOT, REUSE_CLOUD, HeuristicPolicy
-from offbench.envs.fleet.env import FLEET_GROUP
+from offbench.envs.fleet.env import FLEET_GROUP, FleetEnv
 
-__all__ = ["PerRobot", "StaggeredPolicy"]
+__all__ = ["PerRobot", "StaggeredPolicy", "fleet_returns"]
 
 
 class PerRobot(TensorDictModuleBase):
@@ -74,3 +74,30 @@ class StaggeredPolicy(HeuristicPolicy):
         send = mask[..., QUERY_CLOUD] & turn & on_pace
         hold = torch.where(mask[..., REUSE_CLOUD], REUSE_CLOUD, QUERY_ROBOT)
         return torch.where(send, QUERY_CLOUD, hold)
+
+
+def fleet_returns(env: FleetEnv, policy: Any, rows: torch.Tensor, budgets: torch.Tensor,
+                  link_keys: torch.Tensor, *, greedy: bool = True) -> torch.Tensor:
+    """``[F, robots]`` returns of ``policy`` on the fleet episodes ``rows`` (``[F, robots]``).
+
+    The episodes play in waves of ``env.num_envs`` fleets; a learner's policy acts by its mode
+    (``greedy``) unless told otherwise.
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    F = rows.shape[0]
+    env.set_schedule(rows, budgets, link_keys=link_keys)
+    totals = torch.zeros(F, env.robots, dtype=torch.float64)
+    waves = -(-F // env.num_envs)
+    mode = ExplorationType.MODE if greedy else ExplorationType.RANDOM
+    with torch.no_grad(), set_exploration_type(mode):
+        for _ in range(waves):
+            td = env.reset()
+            episode = td.get("episode").clone()
+            for _ in range(env.horizon):
+                td = env.step(policy(td))["next"]
+                reward = td.get((FLEET_GROUP, "reward")).squeeze(-1).to(torch.float64)
+                live = episode >= 0
+                totals.index_add_(0, episode[live], reward[live])
+    env.clear_schedule()
+    return totals

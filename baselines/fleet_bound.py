@@ -38,7 +38,10 @@ from offbench.envs.fleet.link import FleetLink
 from offbench.envs.links.link import ARRIVAL_TOLERANCE
 from offbench.envs.rewards import RewardModel
 
-__all__ = ["AlonePlans", "alone_plans", "relaxed_values", "fleet_bound", "FleetBound", "PRICE_GRID"]
+__all__ = [
+    "AlonePlans", "alone_plans", "relaxed_values", "relaxed_plans", "PlannedFleetPolicy", "fleet_bound", "FleetBound",
+    "feasible_fleet_returns", "PRICE_GRID",
+]
 
 #: Prices tried, as fractions of the price at which no answer is worth its bytes (plus zero).
 PRICE_GRID = (0.0, *(2.0 ** -k for k in range(20, -1, -1)))
@@ -98,6 +101,7 @@ def relaxed_values(
     reward: RewardModel,
     price: torch.Tensor | float = 0.0,
     max_budget: int | None = None,
+    decisions: list | None = None,
 ) -> torch.Tensor:
     """``[E, B + 1]``: the relaxed robot's best ``R - price * W`` with ``b`` cloud queries, ``b = 0..B``.
 
@@ -108,6 +112,9 @@ def relaxed_values(
         reward: the reward model (zero-one loss).
         price: price per wire byte of an answer entered, a number or ``[E]``.
         max_budget: ``B`` (default ``T``).
+        decisions: a list to append each step's optimal choices to (last step first), for
+            :func:`relaxed_plans`: ``act`` (the action), ``now`` (a cloud query's answer, ready at
+            once, enters now) and ``enter`` (an arrived answer enters at the step's start).
 
     Raises:
         ValueError: for a loss other than zero-one.
@@ -153,18 +160,93 @@ def relaxed_values(
         free_p = torch.cat([torch.ones(E, 1, dtype=torch.bool), sent & (t >= free_at)], dim=1)  # [E, P]
         a3 = torch.where(b_ok & free_p.view(E, 1, 1, 1, P), best3.unsqueeze(-1), neg)
         W = torch.maximum(torch.maximum(a0, a1), torch.maximum(a2, a3))
+        if decisions is not None:
+            act = torch.stack(torch.broadcast_tensors(a0, a1, a2, a3), dim=-1).argmax(-1).to(torch.int8)
+            enter_now = now.view(E, 1, 1, 1) & (enter.unsqueeze(-1) > keep)
         # Entry, at the start of step t: a delivered answer that has arrived may enter (or wait).
         arrived = sent & ~lost & (arrival <= t)  # [E, T]
         c_idx = c_now.view(E, 1, 1, 1, T).expand(E, B + 1, K1, 1, T)
         entered = W[..., :1].expand(E, B + 1, K1, K1, T).gather(3, c_idx)
         entered = entered.expand(E, B + 1, K1, K1, T) - charge.view(E, 1, 1, 1, T)
         pending = W[..., 1:]
+        if decisions is not None:
+            decisions.append({"act": act, "now": enter_now, "enter": arrived.view(E, 1, 1, 1, T) & (entered > pending)})
         pending = torch.where(arrived.view(E, 1, 1, 1, T), torch.maximum(pending, entered), pending)
         # A lost request stops being pending once its link is free again.
         timed_out = sent & lost & (t >= free_at)
         pending = torch.where(timed_out.view(E, 1, 1, 1, T), W[..., :1], pending)
         V = torch.cat([W[..., :1], pending], dim=-1)
     return V[:, :, 0, 0, 0]
+
+
+def relaxed_plans(
+    label: torch.Tensor,
+    robot_pred: torch.Tensor,
+    cloud_pred: torch.Tensor,
+    arrival: torch.Tensor,
+    free_at: torch.Tensor,
+    lost: torch.Tensor,
+    wire: torch.Tensor,
+    num_classes: int,
+    reward: RewardModel,
+    budgets: torch.Tensor,
+    price: torch.Tensor | float = 0.0,
+) -> torch.Tensor:
+    """``[E, T]`` the actions of an optimal relaxed trajectory of each robot-episode with ``budgets`` ``[E]``.
+
+    The arguments are those of :func:`relaxed_values`. Replayed through the real fleet
+    (:class:`PlannedFleetPolicy`), the plans are a feasible fleet policy: a lower bound on the
+    fleet's optimum.
+    """
+    decisions: list = []
+    budgets = torch.as_tensor(budgets, dtype=torch.int64)
+    relaxed_values(label, robot_pred, cloud_pred, arrival, free_at, lost, wire, num_classes, reward, price,
+                   int(budgets.max()), decisions=decisions)
+    decisions.reverse()
+    E, T = label.shape
+    e = torch.arange(E)
+    b, r, c, p = budgets.clone(), torch.zeros(E, dtype=torch.int64), torch.zeros(E, dtype=torch.int64), torch.zeros(E, dtype=torch.int64)
+    actions = torch.zeros(E, T, dtype=torch.int64)
+    for t, step in enumerate(decisions):
+        tau = (p - 1).clamp(min=0)
+        pending = p > 0
+        enter = pending & step["enter"][e, b, r, c, tau]
+        c = torch.where(enter, cloud_pred[e, tau] + 1, c)
+        p = torch.where(enter, 0, p)
+        p = torch.where(pending & lost[e, tau] & (t >= free_at[e, tau]), 0, p)
+        a = step["act"][e, b, r, c, p].long()
+        now = step["now"][e, b, r, c]
+        actions[:, t] = a
+        r = torch.where(a == 2, robot_pred[:, t] + 1, r)
+        c = torch.where((a == 3) & now, cloud_pred[:, t] + 1, c)
+        p = torch.where(a == 3, torch.where(now, 0, 1 + t), p)
+        b = torch.where(a == 3, b - 1, b)
+    return actions
+
+
+class PlannedFleetPolicy(torch.nn.Module):
+    """Plays fixed per-robot plans ``[F, N, T]`` in a fleet env scheduled with those ``F`` episodes.
+
+    The real uplink is slower than each robot's plan alone, so a planned action can be invalid when
+    its turn comes (the link still busy, an answer not yet in the cache): it is then replaced by a
+    robot query, which is always valid. The fleet's return under this policy is a lower bound on
+    its hindsight optimum.
+    """
+
+    def __init__(self, plans: torch.Tensor) -> None:
+        super().__init__()
+        self.plans = plans
+
+    def forward(self, tensordict):
+        from offbench.envs.fleet.env import FLEET_GROUP
+
+        episode = tensordict.get("episode").clamp(min=0)
+        t = tensordict.get("t").clamp(max=self.plans.shape[-1] - 1)
+        planned = self.plans[episode, :, t]  # [E, N]
+        mask = tensordict.get((FLEET_GROUP, "action_mask"))
+        valid = mask.gather(-1, planned.unsqueeze(-1)).squeeze(-1)
+        tensordict.set((FLEET_GROUP, "action"), torch.where(valid, planned, 2))
+        return tensordict
 
 
 @dataclass(frozen=True)
@@ -216,3 +298,28 @@ def fleet_bound(env: FleetEnv, rows: torch.Tensor, budgets: torch.Tensor, link_k
         best = torch.where(better, mine, best)
         best_price = torch.where(better, price, best_price)
     return FleetBound(bound=best, price=best_price, decoupled=decoupled if decoupled is not None else best)
+
+
+def feasible_fleet_returns(env: FleetEnv, rows: torch.Tensor, budgets: torch.Tensor, link_keys: torch.Tensor,
+                           price: float = 0.0) -> torch.Tensor:
+    """``[F]`` fleet returns of each robot's relaxed plan (at ``price``) replayed through the real fleet.
+
+    A valid fleet policy, so each is at most the fleet's hindsight optimum.
+    """
+    rows = torch.as_tensor(rows, dtype=torch.int64)
+    F, N = rows.shape
+    T = env.horizon
+    budgets = torch.as_tensor(budgets, dtype=torch.int64)
+    budgets = budgets[:, None].expand(F, N) if budgets.ndim == 1 else budgets
+    keys = torch.as_tensor(link_keys, dtype=torch.int64)
+    payload = env._payload.reshape(env.bank.num_traces, T)[rows]
+    plans = alone_plans(env.link, keys, payload)
+    flat = {name: getattr(plans, name).reshape(F * N, T) for name in ("arrival", "free_at", "lost", "wire")}
+    traces = {name: getattr(env.bank, name)[rows.reshape(-1)] for name in ("label", "robot_pred", "cloud_pred")}
+    actions = relaxed_plans(
+        traces["label"], traces["robot_pred"], traces["cloud_pred"], flat["arrival"], flat["free_at"], flat["lost"],
+        flat["wire"], env.bank.num_classes, env.reward_model, budgets.reshape(-1), price,
+    ).reshape(F, N, T)
+    from offbench.baselines.fleet import fleet_returns
+
+    return fleet_returns(env, PlannedFleetPolicy(actions), rows, budgets, keys).sum(1)

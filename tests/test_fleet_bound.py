@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from offbench.baselines.fleet import PerRobot, StaggeredPolicy
-from offbench.baselines.fleet_bound import alone_plans, fleet_bound, relaxed_values
+from offbench.baselines.fleet_bound import alone_plans, feasible_fleet_returns, fleet_bound, relaxed_values
 from offbench.baselines.heuristics import AllRobotPolicy, BudgetAwarePolicy, RandomPolicy
 from offbench.baselines.link_policies import OnChangePolicy, PeriodicPolicy, StreamPolicy
 from offbench.baselines.oracle_dp import solve_oracle
@@ -82,18 +82,24 @@ def _joint_optimum(env: FleetEnv, rows, budgets, key, link) -> float:
     return float(total[~masked].max())
 
 
-def test_the_bound_is_at_least_the_exact_joint_optimum_of_tiny_fleets() -> None:
-    gaps, priced = [], 0
+def test_bound_optimum_and_feasible_plan_are_ordered_on_tiny_fleets() -> None:
+    """bound >= exact joint optimum (every joint action sequence through the real env) >= the
+    relaxed plans replayed through the real fleet, on every instance."""
+    gaps, priced, feasibles = [], 0, []
     for instance in (0, 2, 5, 6, 9, 16, 21, 22):
         env, rows, budgets, key, link = _tiny(instance)
         optimum = _joint_optimum(env, rows, budgets, key, link)
         bound = fleet_bound(env, rows, budgets, key)
-        assert float(bound.bound[0]) >= optimum - 1e-9, instance
+        feasible = float(feasible_fleet_returns(env, rows, budgets, key)[0])
+        assert float(bound.bound[0]) >= optimum - 1e-9 >= feasible - 2e-9, instance
+        feasibles.append(optimum - feasible)
         assert float(bound.bound[0]) <= float(bound.decoupled[0]) + 1e-9
         gaps.append(float(bound.bound[0]) - optimum)
         priced += float(bound.bound[0]) < float(bound.decoupled[0]) - 1e-9
     # Not vacuous: tight on some fleets, strictly above on others, and the price tightened one.
     assert min(gaps) == pytest.approx(0.0, abs=1e-9) and max(gaps) > 1.0 and priced >= 1
+    # The replayed relaxed plans reach the optimum on some fleets (so the lower bound is not trivial).
+    assert min(feasibles) == pytest.approx(0.0, abs=1e-9)
 
 
 def test_the_relaxed_robot_is_at_least_the_exact_single_robot_oracle() -> None:
