@@ -275,28 +275,35 @@ def fleet_bound(env: FleetEnv, rows: torch.Tensor, budgets: torch.Tensor, link_k
     T = env.horizon
     budgets = torch.as_tensor(budgets, dtype=torch.int64)
     budgets = budgets[:, None].expand(F, N) if budgets.ndim == 1 else budgets
+    keys = torch.as_tensor(link_keys, dtype=torch.int64)
+    # Episodes that differ only in their budgets share one solve (the DP covers every budget).
+    fleets, which = torch.unique(torch.cat([rows, keys[:, None]], dim=1), dim=0, return_inverse=True)
+    U = fleets.shape[0]
+    u_rows, u_keys = fleets[:, :N], fleets[:, N]
     bank = env.bank
-    payload = env._payload.reshape(bank.num_traces, T)[rows]  # [F, N, T]
-    plans = alone_plans(env.link, torch.as_tensor(link_keys, dtype=torch.int64), payload)
-    capacity = env.link.bytes_per_step(torch.as_tensor(link_keys, dtype=torch.int64), T).sum(1)  # [F]
-    flat = {name: getattr(plans, name).reshape(F * N, T) for name in ("arrival", "free_at", "lost", "wire")}
-    traces = {name: getattr(bank, name)[rows.reshape(-1)] for name in ("label", "robot_pred", "cloud_pred")}
-    top = float(env.reward_model.alpha) * T / max(float(flat["wire"].min()), 1.0)
+    payload = env._payload.reshape(bank.num_traces, T)[u_rows]  # [U, N, T]
+    plans = alone_plans(env.link, u_keys, payload)
+    capacity = env.link.bytes_per_step(u_keys, T).sum(1)  # [U]
+    flat = {name: getattr(plans, name).reshape(U * N, T) for name in ("arrival", "free_at", "lost", "wire")}
+    traces = {name: getattr(bank, name)[u_rows.reshape(-1)] for name in ("label", "robot_pred", "cloud_pred")}
+    # Each fleet's price scale, from its own requests only: its bound never depends on the batch.
+    top = float(env.reward_model.alpha) * T / plans.wire.reshape(U, -1).min(1).values.clamp(min=1.0)  # [U]
     best = torch.full((F,), math.inf, dtype=torch.float64)
     best_price = torch.zeros(F, dtype=torch.float64)
     decoupled = None
     for fraction in prices:
-        price = fraction * top
+        price = fraction * top  # [U]
         values = relaxed_values(
             traces["label"], traces["robot_pred"], traces["cloud_pred"], flat["arrival"], flat["free_at"],
-            flat["lost"], flat["wire"], bank.num_classes, env.reward_model, price, int(budgets.max()),
-        )
-        mine = values.gather(1, budgets.reshape(-1, 1)).reshape(F, N).sum(1) + price * capacity
+            flat["lost"], flat["wire"], bank.num_classes, env.reward_model, price.repeat_interleave(N),
+            int(budgets.max()),
+        ).reshape(U, N, -1)
+        mine = values[which].gather(2, budgets.unsqueeze(-1)).squeeze(-1).sum(1) + (price * capacity)[which]
         if fraction == 0.0:
             decoupled = mine
         better = mine < best
         best = torch.where(better, mine, best)
-        best_price = torch.where(better, price, best_price)
+        best_price = torch.where(better, price[which], best_price)
     return FleetBound(bound=best, price=best_price, decoupled=decoupled if decoupled is not None else best)
 
 

@@ -160,3 +160,14 @@ def test_no_fleet_policy_beats_the_bound_on_any_episode() -> None:
             td = env.step(PerRobot(heuristic)(td))["next"]
             total += td[FLEET_GROUP, "reward"].squeeze(-1).sum(-1).double()
         assert bool((total <= bound + 1e-9).all()), name
+
+
+def test_an_episode_bound_depends_on_its_inputs_only() -> None:
+    env, rows, _, key, _ = _tiny(6)
+    other, other_rows, _, other_key, _ = _tiny(9)
+    both_rows = torch.cat([rows, rows, other_rows % env.bank.num_traces])
+    both = fleet_bound(env, both_rows, torch.tensor([4, 2, 4]), torch.cat([key, key, other_key]))
+    alone4 = fleet_bound(env, rows, torch.tensor([4]), key)
+    alone2 = fleet_bound(env, rows, torch.tensor([2]), key)
+    assert float(both.bound[0]) == float(alone4.bound[0]) and float(both.bound[1]) == float(alone2.bound[0])
+    assert float(both.price[0]) == float(alone4.price[0])
