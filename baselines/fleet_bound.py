@@ -39,7 +39,7 @@ from offbench.envs.links.link import ARRIVAL_TOLERANCE
 from offbench.envs.rewards import RewardModel
 
 __all__ = [
-    "AlonePlans", "alone_plans", "relaxed_values", "relaxed_plans", "PlannedFleetPolicy", "fleet_bound", "FleetBound",
+    "AlonePlans", "alone_plans", "RobotEpisodes", "robot_episodes", "relaxed_values", "relaxed_plans", "PlannedFleetPolicy", "fleet_bound", "FleetBound",
     "feasible_fleet_returns", "PRICE_GRID",
 ]
 
@@ -89,14 +89,33 @@ def alone_plans(link: FleetLink, fleet_keys: torch.Tensor, payload: torch.Tensor
     return AlonePlans(arrival=arrival, free_at=torch.where(lost, free_lost, free_delivered), lost=lost, wire=wire)
 
 
+@dataclass(frozen=True)
+class RobotEpisodes:
+    """Each robot-episode's relaxed problem: its trace and its plan alone, ``[E, T]`` each."""
+
+    label: torch.Tensor
+    robot_pred: torch.Tensor
+    cloud_pred: torch.Tensor
+    arrival: torch.Tensor
+    free_at: torch.Tensor
+    lost: torch.Tensor
+    wire: torch.Tensor
+
+
+def robot_episodes(env: FleetEnv, rows: torch.Tensor, link_keys: torch.Tensor) -> RobotEpisodes:
+    """The relaxed problems of the robots of fleet episodes ``rows`` ``[F, N]``, robot-major per fleet."""
+    F, N = rows.shape
+    T = env.horizon
+    plans = alone_plans(env.link, link_keys, env._payload.reshape(env.bank.num_traces, T)[rows])
+    flat = rows.reshape(-1)
+    return RobotEpisodes(
+        label=env.bank.label[flat], robot_pred=env.bank.robot_pred[flat], cloud_pred=env.bank.cloud_pred[flat],
+        **{name: getattr(plans, name).reshape(F * N, T) for name in ("arrival", "free_at", "lost", "wire")},
+    )
+
+
 def relaxed_values(
-    label: torch.Tensor,
-    robot_pred: torch.Tensor,
-    cloud_pred: torch.Tensor,
-    arrival: torch.Tensor,
-    free_at: torch.Tensor,
-    lost: torch.Tensor,
-    wire: torch.Tensor,
+    episodes: RobotEpisodes,
     num_classes: int,
     reward: RewardModel,
     price: torch.Tensor | float = 0.0,
@@ -106,8 +125,7 @@ def relaxed_values(
     """``[E, B + 1]``: the relaxed robot's best ``R - price * W`` with ``b`` cloud queries, ``b = 0..B``.
 
     Args:
-        label, robot_pred, cloud_pred: ``[E, T]`` int64 traces.
-        arrival, free_at, lost, wire: ``[E, T]`` the robot's plan alone (:func:`alone_plans`).
+        episodes: the robot-episodes (traces and plans alone, :func:`robot_episodes`).
         num_classes: ``K``.
         reward: the reward model (zero-one loss).
         price: price per wire byte of an answer entered, a number or ``[E]``.
@@ -121,6 +139,8 @@ def relaxed_values(
     """
     if reward.loss != "zero-one":
         raise ValueError(f"the fleet bound supports the zero-one loss only, not {reward.loss!r}")
+    label, robot_pred, cloud_pred = episodes.label, episodes.robot_pred, episodes.cloud_pred
+    arrival, free_at, lost, wire = episodes.arrival, episodes.free_at, episodes.lost, episodes.wire
     E, T = label.shape
     B = T if max_budget is None else int(max_budget)
     K1 = num_classes + 1
@@ -180,13 +200,7 @@ def relaxed_values(
 
 
 def relaxed_plans(
-    label: torch.Tensor,
-    robot_pred: torch.Tensor,
-    cloud_pred: torch.Tensor,
-    arrival: torch.Tensor,
-    free_at: torch.Tensor,
-    lost: torch.Tensor,
-    wire: torch.Tensor,
+    episodes: RobotEpisodes,
     num_classes: int,
     reward: RewardModel,
     budgets: torch.Tensor,
@@ -200,10 +214,10 @@ def relaxed_plans(
     """
     decisions: list = []
     budgets = torch.as_tensor(budgets, dtype=torch.int64)
-    relaxed_values(label, robot_pred, cloud_pred, arrival, free_at, lost, wire, num_classes, reward, price,
-                   int(budgets.max()), decisions=decisions)
+    relaxed_values(episodes, num_classes, reward, price, int(budgets.max()), decisions=decisions)
     decisions.reverse()
-    E, T = label.shape
+    E, T = episodes.label.shape
+    robot_pred, cloud_pred, free_at, lost = episodes.robot_pred, episodes.cloud_pred, episodes.free_at, episodes.lost
     e = torch.arange(E)
     b, r, c, p = budgets.clone(), torch.zeros(E, dtype=torch.int64), torch.zeros(E, dtype=torch.int64), torch.zeros(E, dtype=torch.int64)
     actions = torch.zeros(E, T, dtype=torch.int64)
@@ -280,23 +294,17 @@ def fleet_bound(env: FleetEnv, rows: torch.Tensor, budgets: torch.Tensor, link_k
     fleets, which = torch.unique(torch.cat([rows, keys[:, None]], dim=1), dim=0, return_inverse=True)
     U = fleets.shape[0]
     u_rows, u_keys = fleets[:, :N], fleets[:, N]
-    bank = env.bank
-    payload = env._payload.reshape(bank.num_traces, T)[u_rows]  # [U, N, T]
-    plans = alone_plans(env.link, u_keys, payload)
+    episodes = robot_episodes(env, u_rows, u_keys)
     capacity = env.link.bytes_per_step(u_keys, T).sum(1)  # [U]
-    flat = {name: getattr(plans, name).reshape(U * N, T) for name in ("arrival", "free_at", "lost", "wire")}
-    traces = {name: getattr(bank, name)[u_rows.reshape(-1)] for name in ("label", "robot_pred", "cloud_pred")}
     # Each fleet's price scale, from its own requests only: its bound never depends on the batch.
-    top = float(env.reward_model.alpha) * T / plans.wire.reshape(U, -1).min(1).values.clamp(min=1.0)  # [U]
+    top = float(env.reward_model.alpha) * T / episodes.wire.reshape(U, -1).min(1).values.clamp(min=1.0)  # [U]
     best = torch.full((F,), math.inf, dtype=torch.float64)
     best_price = torch.zeros(F, dtype=torch.float64)
     decoupled = None
     for fraction in prices:
         price = fraction * top  # [U]
         values = relaxed_values(
-            traces["label"], traces["robot_pred"], traces["cloud_pred"], flat["arrival"], flat["free_at"],
-            flat["lost"], flat["wire"], bank.num_classes, env.reward_model, price.repeat_interleave(N),
-            int(budgets.max()),
+            episodes, env.bank.num_classes, env.reward_model, price.repeat_interleave(N), int(budgets.max()),
         ).reshape(U, N, -1)
         mine = values[which].gather(2, budgets.unsqueeze(-1)).squeeze(-1).sum(1) + (price * capacity)[which]
         if fraction == 0.0:
@@ -319,13 +327,8 @@ def feasible_fleet_returns(env: FleetEnv, rows: torch.Tensor, budgets: torch.Ten
     budgets = torch.as_tensor(budgets, dtype=torch.int64)
     budgets = budgets[:, None].expand(F, N) if budgets.ndim == 1 else budgets
     keys = torch.as_tensor(link_keys, dtype=torch.int64)
-    payload = env._payload.reshape(env.bank.num_traces, T)[rows]
-    plans = alone_plans(env.link, keys, payload)
-    flat = {name: getattr(plans, name).reshape(F * N, T) for name in ("arrival", "free_at", "lost", "wire")}
-    traces = {name: getattr(env.bank, name)[rows.reshape(-1)] for name in ("label", "robot_pred", "cloud_pred")}
     actions = relaxed_plans(
-        traces["label"], traces["robot_pred"], traces["cloud_pred"], flat["arrival"], flat["free_at"], flat["lost"],
-        flat["wire"], env.bank.num_classes, env.reward_model, budgets.reshape(-1), price,
+        robot_episodes(env, rows, keys), env.bank.num_classes, env.reward_model, budgets.reshape(-1), price,
     ).reshape(F, N, T)
     from offbench.baselines.fleet import fleet_returns
 

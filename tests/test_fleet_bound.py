@@ -15,7 +15,13 @@ import pytest
 import torch
 
 from offbench.baselines.fleet import PerRobot, StaggeredPolicy
-from offbench.baselines.fleet_bound import alone_plans, feasible_fleet_returns, fleet_bound, relaxed_values
+from offbench.baselines.fleet_bound import (
+    RobotEpisodes,
+    alone_plans,
+    feasible_fleet_returns,
+    fleet_bound,
+    relaxed_values,
+)
 from offbench.baselines.heuristics import AllRobotPolicy, BudgetAwarePolicy, RandomPolicy
 from offbench.baselines.link_policies import OnChangePolicy, PeriodicPolicy, StreamPolicy
 from offbench.baselines.oracle_dp import solve_oracle
@@ -111,8 +117,9 @@ def test_the_relaxed_robot_is_at_least_the_exact_single_robot_oracle() -> None:
     plan = make_link(spec, 0.1).plan(keys, payload)
     alone = alone_plans(FleetLink.from_spec(spec), keys, payload[:, None, :])
     assert torch.equal(alone.arrival[:, 0], plan.arrival.clamp(max=12)) and torch.equal(alone.free_at[:, 0].clamp(max=12), plan.free_at.clamp(max=12))
-    relaxed = relaxed_values(bank.label, bank.robot_pred, bank.cloud_pred, alone.arrival[:, 0], alone.free_at[:, 0],
-                             alone.lost[:, 0], alone.wire[:, 0], bank.num_classes, reward_preset("paper-code"))
+    episodes = RobotEpisodes(bank.label, bank.robot_pred, bank.cloud_pred, alone.arrival[:, 0], alone.free_at[:, 0],
+                             alone.lost[:, 0], alone.wire[:, 0])
+    relaxed = relaxed_values(episodes, bank.num_classes, reward_preset("paper-code"))
     for budget in (0, 2, 5, 12):
         exact = solve_oracle(bank.label, bank.robot_pred, bank.robot_conf, bank.cloud_pred, bank.cloud_conf,
                              torch.full((40,), budget), reward_preset("paper-code"), bank.num_classes, link=plan).value
@@ -131,9 +138,9 @@ def test_late_entry_recovers_what_the_faster_link_lost() -> None:
     spec = {"name": "constant", "mbps": 3.0, "overhead": 1.23, "compute_seconds": 0.02, "downlink_seconds": 0.05,
             "timeout_steps": 4, "loss": None}
     plan = make_link(spec, 0.1).plan(torch.tensor([20]), torch.full((1, 16), 60_000.0, dtype=torch.float64))
-    relaxed = relaxed_values(bank.label[row], bank.robot_pred[row], bank.cloud_pred[row], plan.arrival, plan.free_at,
-                             torch.zeros(1, 16, dtype=torch.bool), torch.full((1, 16), 73_800.0), bank.num_classes,
-                             reward_preset("paper-code"))
+    episodes = RobotEpisodes(bank.label[row], bank.robot_pred[row], bank.cloud_pred[row], plan.arrival, plan.free_at,
+                             torch.zeros(1, 16, dtype=torch.bool), torch.full((1, 16), 73_800.0))
+    relaxed = relaxed_values(episodes, bank.num_classes, reward_preset("paper-code"))
     assert float(relaxed[0, 4]) >= _oracle_return(1.5)[0]
 
 
