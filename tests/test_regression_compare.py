@@ -278,3 +278,23 @@ def test_partial_runs_judge_and_update_only_what_they_measured(regression, tmp_p
     assert _main(compare, "--update", "--partial", run, "--baseline", base) == 0
     data = json.loads(base.read_text())["metrics"]
     assert data["one"]["value"] == pytest.approx(1.1) and data["two"]["value"] == 1.0
+
+
+def test_a_partial_update_records_the_old_runs_and_the_new_of_a_group(regression, tmp_path):
+    compare, metrics = regression
+    base = _baseline_file(tmp_path / "baseline.json", compare,
+                          one=_entry(compare, metrics, "one", 1.0), two=_entry(compare, metrics, "two", 1.0))
+    data = json.loads(base.read_text())
+    data["groups"] = {"env": {"runs": 2, "commits": ["old1"], "run_times": ["2026-01-01T00:00:00"],
+                              "machine": ["Old CPU"], "load_average_1min": [1.0, 2.0], "updated": "x"}}
+    base.write_text(json.dumps(data))
+    run = _run_file(tmp_path / "run.json", _measurement(metrics, "one", 1.1, load=4.0))
+    assert _main(compare, "--update", "--partial", run, "--baseline", base) == 0
+    group = json.loads(base.read_text())["groups"]["env"]
+    assert group["runs"] == 3 and "old1" in group["commits"] and "abc123" in group["commits"]
+    assert "Old CPU" in group["machine"] and group["load_average_1min"] == [1.0, 4.0]
+    # Measuring every metric of the group replaces the record.
+    both = _run_file(tmp_path / "both.json", _measurement(metrics, "one", 1.1), _measurement(metrics, "two", 1.0))
+    assert _main(compare, "--update", "--partial", both, "--baseline", base) == 0
+    assert json.loads(base.read_text())["groups"]["env"]["runs"] == 1
+

@@ -343,7 +343,8 @@ def update_baseline(runs: Sequence[Run], baseline: Baseline, *, partial: bool = 
         runs: the runs (several: each metric's median).
         baseline: the baseline to update.
         partial: keep the baseline metrics the runs did not measure (a ``-k`` subset) instead of
-            dropping those of the measured groups.
+            dropping those of the measured groups; a group with such kept metrics then records
+            its old runs and the new ones together.
 
     Returns:
         The new baseline and the names of the metrics it dropped (in a measured group, but no
@@ -374,7 +375,7 @@ def update_baseline(runs: Sequence[Run], baseline: Baseline, *, partial: bool = 
     for group in sorted(groups):
         group_runs = [r for r in runs if any(m.group == group for m in r.measurements.values())]
         one_minute = loads.get(group, [])
-        group_info[group] = {
+        info = {
             "updated": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
             "runs": len(group_runs),
             "run_times": sorted({r.when for r in group_runs if r.when}),
@@ -382,6 +383,19 @@ def update_baseline(runs: Sequence[Run], baseline: Baseline, *, partial: bool = 
             "machine": sorted({r.machine for r in group_runs if r.machine}),
             "load_average_1min": [min(one_minute), max(one_minute)] if one_minute else [],
         }
+        # A partial update that leaves some of the group's metrics as they were: the group was
+        # measured by the old runs and the new ones together, so its record holds both.
+        kept = any(e.group == group and n not in by_name for n, e in metrics.items())
+        old = baseline.groups.get(group)
+        if partial and kept and old:
+            loads_all = [*(old.get("load_average_1min") or []), *info["load_average_1min"]]
+            info = {
+                "updated": info["updated"],
+                "runs": int(old.get("runs") or 0) + info["runs"],
+                **{key: sorted({*(old.get(key) or []), *info[key]}) for key in ("run_times", "commits", "machine")},
+                "load_average_1min": [min(loads_all), max(loads_all)] if loads_all else [],
+            }
+        group_info[group] = info
     return Baseline(metrics, group_info), dropped
 
 
