@@ -272,6 +272,14 @@ class FleetBound:
     decoupled: torch.Tensor
 
 
+def _fleet_episodes(rows, budgets, link_keys) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Fleet episodes as int64 tensors: rows ``[F, N]``, budgets ``[F, N]`` (from ``[F]`` too), keys ``[F]``."""
+    rows = torch.as_tensor(rows, dtype=torch.int64)
+    budgets = torch.as_tensor(budgets, dtype=torch.int64)
+    budgets = budgets[:, None].expand(rows.shape) if budgets.ndim == 1 else budgets
+    return rows, budgets, torch.as_tensor(link_keys, dtype=torch.int64)
+
+
 def fleet_bound(env: FleetEnv, rows: torch.Tensor, budgets: torch.Tensor, link_keys: torch.Tensor,
                 prices: tuple[float, ...] = PRICE_GRID) -> FleetBound:
     """Upper bounds on the hindsight optimum of fleet episodes (the sum of the robots' returns).
@@ -284,12 +292,9 @@ def fleet_bound(env: FleetEnv, rows: torch.Tensor, budgets: torch.Tensor, link_k
         prices: fractions of ``alpha * T / (smallest wire bytes)`` to try (0 included: the
             decoupled relaxation).
     """
-    rows = torch.as_tensor(rows, dtype=torch.int64)
+    rows, budgets, keys = _fleet_episodes(rows, budgets, link_keys)
     F, N = rows.shape
     T = env.horizon
-    budgets = torch.as_tensor(budgets, dtype=torch.int64)
-    budgets = budgets[:, None].expand(F, N) if budgets.ndim == 1 else budgets
-    keys = torch.as_tensor(link_keys, dtype=torch.int64)
     # Episodes that differ only in their budgets share one solve (the DP covers every budget).
     fleets, which = torch.unique(torch.cat([rows, keys[:, None]], dim=1), dim=0, return_inverse=True)
     U = fleets.shape[0]
@@ -321,12 +326,9 @@ def feasible_fleet_returns(env: FleetEnv, rows: torch.Tensor, budgets: torch.Ten
 
     A valid fleet policy, so each is at most the fleet's hindsight optimum.
     """
-    rows = torch.as_tensor(rows, dtype=torch.int64)
+    rows, budgets, keys = _fleet_episodes(rows, budgets, link_keys)
     F, N = rows.shape
     T = env.horizon
-    budgets = torch.as_tensor(budgets, dtype=torch.int64)
-    budgets = budgets[:, None].expand(F, N) if budgets.ndim == 1 else budgets
-    keys = torch.as_tensor(link_keys, dtype=torch.int64)
     actions = relaxed_plans(
         robot_episodes(env, rows, keys), env.bank.num_classes, env.reward_model, budgets.reshape(-1), price,
     ).reshape(F, N, T)

@@ -29,7 +29,7 @@ from offbench.envs.rewards import NO_PREDICTION, RewardModel, reward_preset
 from offbench.envs.traces import TraceBank
 
 __all__ = [
-    "OffloadEnv", "PROTOCOLS", "budget_from_fraction", "DEFAULT_BUDGET_FRACS", "observation_names", "observation_index",
+    "OffloadEnv", "PROTOCOLS", "budget_from_fraction", "DEFAULT_BUDGET_FRACS", "observation_names", "observation_index", "done_spec",
 ]
 
 PROTOCOLS = ("paper", "staged")
@@ -82,6 +82,16 @@ def observation_names(bank: TraceBank, *, staged: bool, pending: bool) -> tuple[
     if pending:
         names += ["cloud_pending", "pending_age"]
     return tuple(names)
+
+
+def done_spec(batch: torch.Size) -> Composite:
+    """``done``, ``terminated`` and ``truncated`` (``[*batch, 1]`` bool) at the root of an env's specs."""
+    return Composite(
+        done=Categorical(2, shape=(*batch, 1), dtype=torch.bool),
+        terminated=Categorical(2, shape=(*batch, 1), dtype=torch.bool),
+        truncated=Categorical(2, shape=(*batch, 1), dtype=torch.bool),
+        shape=batch,
+    )
 
 
 def observation_index(names: tuple[str, ...], name: str) -> int:
@@ -237,12 +247,7 @@ class OffloadEnv(EnvBase):
         self.observation_spec = spec
         self.action_spec = Categorical(4, shape=b, dtype=torch.int64)
         self.reward_spec = Unbounded(shape=(*b, 1), dtype=torch.float32)
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(*b, 1), dtype=torch.bool),
-            terminated=Categorical(2, shape=(*b, 1), dtype=torch.bool),
-            truncated=Categorical(2, shape=(*b, 1), dtype=torch.bool),
-            shape=b,
-        )
+        self.done_spec = done_spec(b)
 
     # ------------------------------------------------------------------ state
     def _init_state(self) -> None:

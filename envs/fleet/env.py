@@ -27,7 +27,13 @@ from torchrl.envs import EnvBase
 
 from offbench.envs.budget import FixedBudget
 from offbench.envs.fleet.link import MAX_FLEET_ROBOTS, FleetLink, share_step
-from offbench.envs.offload import DEFAULT_BUDGET_FRACS, budget_from_fraction, observation_index, observation_names
+from offbench.envs.offload import (
+    DEFAULT_BUDGET_FRACS,
+    budget_from_fraction,
+    done_spec,
+    observation_index,
+    observation_names,
+)
 from offbench.envs.rewards import NO_PREDICTION, RewardModel, reward_preset
 from offbench.envs.traces import TraceBank
 
@@ -176,12 +182,7 @@ class FleetEnv(EnvBase):
         self.reward_spec = Composite(
             {FLEET_GROUP: Composite(reward=Unbounded(shape=(*g, 1), dtype=torch.float32), shape=g)}, shape=b
         )
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(*b, 1), dtype=torch.bool),
-            terminated=Categorical(2, shape=(*b, 1), dtype=torch.bool),
-            truncated=Categorical(2, shape=(*b, 1), dtype=torch.bool),
-            shape=b,
-        )
+        self.done_spec = done_spec(b)
 
     # ------------------------------------------------------------------ state
     def _init_state(self) -> None:
