@@ -375,7 +375,9 @@ def _candidates(config: dict[str, Any]) -> list[tuple[float, float]]:
 
 
 def _build(ctx: BuildContext) -> CalibratedPolicy:
-    train = ctx.make_env(split="train", num_envs=1)
+    # The train envs take the fit's own seed, not the cell's: the policy is a function of the
+    # data, the same on every seed (its entry is seed_invariant).
+    train = ctx.make_env(split="train", num_envs=1, seed=FIT_SEED)
     arrived = delay_law(train)
     persistence = label_persistence(train.bank)
     fresh = fresh_mean_losses(train.bank, train.reward_model.loss_fn())
@@ -385,7 +387,7 @@ def _build(ctx: BuildContext) -> CalibratedPolicy:
     traces = torch.arange(min(train.bank.num_traces, VISIT_TRACES))
     budgets = torch.tensor([round(f * train.horizon) for f in train.budget_fracs])
     rows, budgets = traces.repeat_interleave(budgets.numel()), budgets.repeat(traces.numel())
-    player = ctx.make_env(split="train", num_envs=rows.numel())
+    player = ctx.make_env(split="train", num_envs=rows.numel(), seed=FIT_SEED)
     spread = torch.tensor(MULTIPLIERS, dtype=torch.float32).repeat(-(-rows.numel() // len(MULTIPLIERS)))
     scout = CalibratedPolicy(player, models, arrived, persistence, fresh, spread[: rows.numel()], max(SLACKS))
     models = fit_error_models(train.bank, visited=visited_rows(player, scout, rows, budgets))
@@ -442,4 +444,5 @@ CALIBRATED = AlgoEntry(
     },
     splits=("train", "val"),
     sweep_size=lambda config: 0 if len(_candidates(config)) == 1 else len(_candidates(config)),
+    seed_invariant=True,
 )

@@ -318,12 +318,14 @@ ALL_ROBOT = AlgoEntry(
     description="query the on-board model at every step (score 0 of the normalised score)",
     build=lambda ctx: AllRobotPolicy(ctx.env),
     splits=(),
+    seed_invariant=True,
 )
 ALL_CLOUD = AlgoEntry(
     id="all-cloud",
     description="query the cloud every T/N_budget steps and hold its answer (the paper's)",
     build=lambda ctx: AllCloudPolicy(ctx.env),
     splits=(),
+    seed_invariant=True,
 )
 THRESHOLD = AlgoEntry(
     id="threshold",
@@ -336,12 +338,14 @@ THRESHOLD = AlgoEntry(
     },
     splits=("val",),
     sweep_size=lambda config: 0 if config.get("threshold") is not None else len(_grid(0.0, 1.0, float(config["step"]))),
+    seed_invariant=True,
 )
 PERCENTILE = AlgoEntry(
     id="percentile",
     description="the paper's heuristic: offload the budget-fraction least-confident inputs",
     build=_build_percentile,
     splits=("val",),
+    seed_invariant=True,
 )
 BUDGET_AWARE = AlgoEntry(
     id="budget-aware",
@@ -354,4 +358,5 @@ BUDGET_AWARE = AlgoEntry(
     },
     splits=("val",),
     sweep_size=lambda config: 0 if config.get("distance") is not None else len(_grid(0.05, 0.5, float(config["step"]))),
+    seed_invariant=True,
 )

@@ -163,6 +163,7 @@ STREAM = AlgoEntry(
     description="send every scan the link can take (whenever it is free); else the freshest answer",
     build=lambda ctx: StreamPolicy(ctx.env),
     splits=(),
+    seed_invariant=True,
 )
 PERIODIC = AlgoEntry(
     id="periodic",
@@ -175,6 +176,7 @@ PERIODIC = AlgoEntry(
     },
     splits=("val",),
     sweep_size=lambda config: 0 if config.get("period") is not None else int(config["max_period"]),
+    seed_invariant=True,
 )
 ON_CHANGE = AlgoEntry(
     id="on-change",
@@ -187,4 +189,5 @@ ON_CHANGE = AlgoEntry(
     },
     splits=("val",),
     sweep_size=lambda config: 0 if config.get("threshold") is not None else len(change_thresholds(float(config["step"]))),
+    seed_invariant=True,
 )

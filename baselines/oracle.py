@@ -123,4 +123,5 @@ ORACLE = AlgoEntry(
     build=lambda ctx: OraclePolicy(ctx.env),
     privileged=True,
     splits=(),
+    seed_invariant=True,
 )

@@ -159,7 +159,7 @@ def make_grid(
     """The grid a run means: a file or :class:`Grid`, then each given argument overrides its value.
 
     With no grid and neither ``envs`` nor ``algos``, it is the default benchmark: every policy on
-    both Faces envs, seeds 0, 1, 2, with the quick training budget (unless ``quick=False``), into
+    the five built-in scenarios, seeds 0, 1, 2, with the quick training budget (unless ``quick=False``), into
     ``results/default`` as ``benchmarks/grids/default.toml`` (other runs: ``results``).
 
     Raises:

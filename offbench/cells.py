@@ -85,6 +85,8 @@ class CellOutcome:
         note: why a finished cell was run again (its inputs, code or config changed, its table
             did not verify), or that a failure kept the previous result.
         kept_previous: a failed rerun left the previous ``ok`` result in place.
+        shared_from: for a seed-invariant policy's cell that copied another seed's table
+            (:mod:`offbench.sharing`), that cell's run id.
     """
 
     cell: Cell
@@ -94,6 +96,7 @@ class CellOutcome:
     error: str | None = None
     note: str | None = None
     kept_previous: bool = False
+    shared_from: str | None = None
 
 
 @dataclass(frozen=True)

@@ -401,14 +401,14 @@ def _parser() -> argparse.ArgumentParser:
         "run",
         help="run a grid of env x policy x seed cells",
         description="Run a grid from a TOML file and/or flags. With no grid file and neither --env nor "
-        "--algo, runs the default benchmark: every registered policy on Faces-v0 and Faces-Staged-v0, "
+        "--algo, runs the default benchmark: every registered policy on the five built-in scenarios, "
         "seeds 0,1,2, learners with the quick budget, into results/default (the same grid and place as "
         "benchmarks/grids/default.toml). Otherwise learners train with their full default budget unless "
         "--quick, --frames or --time-limit say otherwise, into results. A run ends by writing the report "
         "of its results directory into OUT/report (--no-report: only name the command that does).",
     )
     run.add_argument("grid", nargs="?", help="grid file (TOML); flags override its values")
-    run.add_argument("--env", help="comma-separated env ids (default: Faces-v0,Faces-Staged-v0)")
+    run.add_argument("--env", help="comma-separated env ids (default: the five built-in scenarios)")
     run.add_argument("--algo", help="comma-separated algorithm ids, or 'all' (default: all)")
     run.add_argument("--seeds", help="comma-separated seeds (default: 0,1,2)")
     run.add_argument("--out", help="results directory (default: results/default for the default benchmark, else results)")

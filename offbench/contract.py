@@ -172,6 +172,12 @@ class AlgoEntry:
         frames_per_second: a learner's expected training speed with one torch thread, for the
             first estimate of a run's time left and for the order cells start in (longest first);
             a run refines it from the speed it measures. None: 10,000. It changes no result.
+        seed_invariant: whether its episodes table is the same on every cell seed but for the
+            seed column: a deterministic policy (not stochastic, not learning) whose build uses no
+            random draw seeded by the cell (a fit or sweep with a fixed seed of its own is fine).
+            A grid then evaluates it once per env and options, on its lowest seed, and gives each
+            other seed a copy of that table (run.json says ``shared_from``). False (the default)
+            runs every seed; a built-in entry's claim is checked by a test on every scenario.
     """
 
     id: str
@@ -191,6 +197,7 @@ class AlgoEntry:
     sweep_size: Callable[[dict[str, Any]], int] | None = None
     quick_frames: int | None = None
     frames_per_second: float | None = None
+    seed_invariant: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.id, str) or not _ALGO_ID.match(self.id):
@@ -202,6 +209,13 @@ class AlgoEntry:
                 f"algorithm {self.id!r} is stochastic=True but has no reseed: give "
                 "reseed=lambda policy, seed: ... so that every trial is seeded (results would "
                 "otherwise depend on the process's global random state)"
+            )
+        if not isinstance(self.seed_invariant, bool):
+            raise RegistrationError(f"algorithm {self.id!r}: seed_invariant must be True or False")
+        if self.seed_invariant and (self.stochastic or self.train is not None):
+            raise RegistrationError(
+                f"algorithm {self.id!r}: seed_invariant=True is for deterministic fixed policies, but it "
+                + ("is stochastic" if self.stochastic else "learns (its weights depend on the seed)")
             )
         if self.splits is not None:
             bad = [s for s in self.splits if s not in ("train", "val")]

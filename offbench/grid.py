@@ -56,8 +56,8 @@ __all__ = [
     "parse_workers",
 ]
 
-#: The default benchmark's scenarios.
-DEFAULT_ENVS = ("Faces-v0", "Faces-Staged-v0")
+#: The default benchmark's scenarios: every built-in one.
+DEFAULT_ENVS = ("Faces-v0", "Faces-Staged-v0", "Video-v0", "Lidar-v0", "Lidar-Shared-v0")
 _KEYS = {"envs", "algos", "seeds", "out", "workers", "protocol", "env_options", "algo_options", "train"}
 #: The quick training budget (``--quick``, the default benchmark) of a learner that does not set
 #: its own (``AlgoEntry.quick_frames``). A frame budget, not a time limit, so that the results do

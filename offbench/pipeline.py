@@ -40,6 +40,7 @@ from offbench.registry import algo_registry
 from offbench.results import atomic_write_parquet, file_sha256, read_run
 from offbench.resume import verify_episodes, why_stale
 from offbench.schema import EPISODES_FILE, FAILURE_FILE, RUN_FILE
+from offbench.sharing import plan_sharing, write_copy
 from offbench.staging import publish, staging_dir, sweep_staging
 from offbench.threads import torch_threads
 
@@ -278,6 +279,7 @@ def run_grid(
     executor: str = "local",
     address: str | None = None,
     on_start: Callable[[Cell], None] | None = None,
+    share_seeds: bool = True,
 ) -> list[CellOutcome]:
     """Run every cell: in this process, in local worker processes, or as Ray tasks.
 
@@ -299,6 +301,9 @@ def run_grid(
         address: with ``"ray"``, an existing cluster's address (``"auto"`` finds the one
             ``ray start --head`` started); None starts a local Ray for the run.
         on_start: called with each cell as it starts (progress reporting).
+        share_seeds: a seed-invariant policy (``AlgoEntry.seed_invariant``) runs on the lowest
+            seed of each group of cells that differ only in their seed, and the others copy its
+            table (:mod:`offbench.sharing`); False runs every cell.
 
     Returns:
         The outcomes, in the order of ``cells``.
@@ -314,14 +319,60 @@ def run_grid(
                 outcomes[i] = CellOutcome(item.cell, "skipped", out / item.cell.run_id)
                 if on_done:
                     on_done(outcomes[i])
-    todo = [i for i in range(len(items)) if i not in outcomes]
+    # A seed-invariant policy runs on its lowest seed; its other seeds copy that table.
+    copies = {i: source for i, source in (plan_sharing(items) if share_seeds else {}).items() if i not in outcomes}
+    followers: dict[int, list[int]] = {}
+    for i, source in copies.items():
+        followers.setdefault(source, []).append(i)
+
+    def copy_after(source: int) -> None:
+        for i in followers.pop(source, []):
+            if on_start:
+                on_start(cell_of(items[i]))
+            outcomes[i] = _copy_cell(items[i], outcomes[source], out)
+            if on_done:
+                on_done(outcomes[i])
+
+    for source in [s for s in followers if s in outcomes]:  # sources skipped as unchanged
+        copy_after(source)
+    todo = [i for i in range(len(items)) if i not in outcomes and i not in copies]
     if todo:
         rest = [items[i] for i in todo]
-        done = runner.run(rest, out, run_item, resume=resume, order=dispatch_order(rest), on_done=on_done,
+        position = {cell_of(item).run_id: todo[k] for k, item in enumerate(rest)}
+
+        def finished(outcome: CellOutcome) -> None:
+            index = position[outcome.cell.run_id]
+            outcomes[index] = outcome
+            if on_done:
+                on_done(outcome)
+            copy_after(index)
+
+        done = runner.run(rest, out, run_item, resume=resume, order=dispatch_order(rest), on_done=finished,
                           on_start=on_start)
         outcomes.update({todo[k]: outcome for k, outcome in done.items()})
+        for source in list(followers):  # an executor that did not report a source as it ended
+            if source in outcomes:
+                copy_after(source)
     sweep_staging(out)
     return [outcomes[i] for i in range(len(items))]
+
+
+def _copy_cell(item: Cell | CheckedCell, source: CellOutcome, out: Path) -> CellOutcome:
+    """The outcome of a seed-invariant cell made as a copy of its source's finished result."""
+    cell, started = cell_of(item), time.time()
+    run_dir = out / cell.run_id
+    if source.status == "failed":
+        error = f"not run: seed {source.cell.seed}'s cell ({source.cell.run_id}) failed, and this seed copies its table"
+        previous = read_run(run_dir)
+        if previous is not None and previous.get("status") == "ok":
+            return CellOutcome(cell, "failed", run_dir, 0.0, error, note="the previous result is kept", kept_previous=True)
+        return CellOutcome(cell, "failed", run_dir, 0.0, error)
+    try:
+        fingerprint = item.fingerprint if isinstance(item, CheckedCell) else check_cells([cell], allow_large=True)[0].fingerprint
+        write_copy(source.run_dir, cell, fingerprint, out)
+    except Exception as exc:
+        return _record_failure(cell, run_dir, read_run(run_dir), exc, started, None, {}, note=None)
+    return CellOutcome(cell, "ok", run_dir, time.time() - started, shared_from=source.cell.run_id)
 
 
 def _unchanged(item: CheckedCell, out: Path) -> bool:

@@ -37,6 +37,7 @@ from offbench.checking import estimate_seconds
 from offbench.registry import algo_registry
 from offbench.results import read_run
 from offbench.schema import RUN_FILE
+from offbench.sharing import plan_sharing
 
 __all__ = ["RunProgress", "CellTimes", "time_left", "duration", "budget_lines"]
 
@@ -45,6 +46,10 @@ SHOWN_RUNNING = 10
 
 
 # ------------------------------------------------------------------------- estimates
+#: What a copy of a seed-invariant cell is expected to take (it writes one table).
+COPY_SECONDS = 0.5
+
+
 @dataclass(frozen=True)
 class _Expected:
     algo: str
@@ -98,6 +103,8 @@ class CellTimes:
 
     def __init__(self, items: Sequence[Cell | CheckedCell]) -> None:
         self._cells = {cell_of(item).run_id: _expected(item) for item in items}
+        # A seed-invariant policy's other seeds copy its first one's table (offbench.sharing).
+        self._copies = {cell_of(items[i]).run_id for i in plan_sharing(items)}
         self._measured: list[_Measured] = []
 
     @property
@@ -107,12 +114,12 @@ class CellTimes:
 
     def prior(self, run_id: str) -> float:
         """The first estimate of a cell (what the executors order cells by)."""
-        return self._cells[run_id].prior
+        return COPY_SECONDS if run_id in self._copies else self._cells[run_id].prior
 
     def finished(self, run_id: str, seconds: float, run: dict[str, Any] | None) -> None:
         """Learn from a cell that ran to the end in ``seconds`` (``run`` is its run.json, if read)."""
         cell = self._cells.get(run_id)
-        if cell is None or not (seconds > 0):
+        if cell is None or not (seconds > 0) or run_id in self._copies:
             return
         train = (run or {}).get("train")
         train = train if isinstance(train, dict) else {}
@@ -122,6 +129,8 @@ class CellTimes:
 
     def seconds(self, run_id: str) -> float:
         """The expected wall time of a cell, from what finished so far."""
+        if run_id in self._copies:
+            return COPY_SECONDS
         cell = self._cells[run_id]
         same = [m for m in self._measured if m.algo == cell.algo]
         near = [m for m in same if m.env_id == cell.env_id] or same
@@ -316,6 +325,8 @@ def _outcome_text(outcome: CellOutcome) -> str:
     if outcome.status == "skipped":
         return "skipped (finished before)"
     if outcome.status == "ok":
+        if outcome.shared_from:
+            return f"copied from {outcome.shared_from} (its results do not depend on the seed)"
         return f"done in {outcome.seconds:.1f} s" + (f" (rerun: {outcome.note})" if outcome.note else "")
     where = f" (see {RUN_FILE})" if (outcome.run_dir / RUN_FILE).exists() and not outcome.kept_previous else ""
     return f"FAILED{where}: {outcome.error}" + (f"; {outcome.note}" if outcome.note else "")

@@ -9,9 +9,9 @@ import pytest
 
 from offbench import api
 from offbench.building import resolve_algo_config
-from offbench.grid import QUICK_TRAIN, quick_train
+from offbench.grid import DEFAULT_ENVS, QUICK_TRAIN, quick_train
 from offbench.pipeline import _train_budget
-from offbench.registry import RegistrationError, algo_registry
+from offbench.registry import RegistrationError, algo_registry, env_registry
 
 ROOT = Path(__file__).resolve().parents[1]
 LEARNERS = [e.id for e in algo_registry.entries() if e.learns]
@@ -65,11 +65,12 @@ def test_frames_and_time_limit_each_override_only_themselves(tmp_path, learner):
 def test_the_default_benchmark_and_its_grid_file_use_the_quick_budget(tmp_path):
     default = api.make_grid()
     assert default.budget == "quick" and default.seeds == [0, 1, 2]
-    assert set(default.envs) == {"Faces-v0", "Faces-Staged-v0"} and default.algos == ["all"]
+    assert set(default.envs) == set(DEFAULT_ENVS) and default.algos == ["all"]
+    assert set(DEFAULT_ENVS) == {e.id for e in env_registry.entries() if env_registry.source(e.id).builtin}
     from_file = api.make_grid(ROOT / "benchmarks" / "grids" / "default.toml")
-    assert from_file.budget == "quick"
+    assert from_file.budget == "quick" and from_file.envs == list(DEFAULT_ENVS) and from_file.seeds == [0, 1, 2]
     full = api.make_grid(ROOT / "benchmarks" / "grids" / "full.toml")
-    assert full.budget == "default"
+    assert full.budget == "default" and full.envs == list(DEFAULT_ENVS) and full.seeds == [0, 1, 2]
     for algo in LEARNERS:
         assert from_file.train_options(algo) == quick_train(algo_registry.get(algo))
         assert full.train_options(algo) == {}

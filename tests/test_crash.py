@@ -67,7 +67,8 @@ def test_a_killed_run_resumes_where_it_stopped(tmp_path):
     stdout, stderr = again.communicate(timeout=900)
     assert again.returncode == 0, stderr
     assert stdout.count("skipped (finished before)") == len(finished)
-    assert stdout.count(": done in ") == left, stdout
+    # all-cloud's seeds past the first copy its table (its results do not depend on the seed).
+    assert stdout.count(": done in ") + stdout.count(": copied from ") == left, stdout
     assert {p.parent.name for p in _finished(out)} == cells
     pd.testing.assert_frame_equal(_complete_and_valid(out), _complete_and_valid(tmp_path / "reference"))
 

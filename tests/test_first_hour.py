@@ -44,9 +44,9 @@ def _cell_lines(lines: list[str]) -> list[re.Match]:
 
 
 # ------------------------------------------------------------------------- estimates
-def _checked(algo: str, seed: int = 0, **config) -> CheckedCell:
+def _checked(algo: str, seed: int = 0, env_id: str = "Faces-v0", **config) -> CheckedCell:
     options = {"frames": config["frames"]} if "frames" in config and config["frames"] != 1_000_000 else {}
-    return CheckedCell(Cell("Faces-v0", algo, seed=seed, algo_options=options), {"algo_config": config})
+    return CheckedCell(Cell(env_id, algo, seed=seed, algo_options=options), {"algo_config": config})
 
 
 def test_each_learner_is_estimated_from_its_own_frames_per_second():
@@ -54,7 +54,7 @@ def test_each_learner_is_estimated_from_its_own_frames_per_second():
     half = _checked("ppo", 2, frames=500_000, time_limit=None)
     capped = _checked("ppo", 3, frames=10_000_000, time_limit=100.0)
     dqn = [_checked("dqn", s, frames=1_000_000, time_limit=None) for s in (0, 1)]
-    fixed = [_checked("all-cloud", s) for s in (0, 1)]
+    fixed = [_checked("random", s) for s in (0, 1)]
     times = CellTimes([*ppo, half, capped, *dqn, *fixed])
     # Before anything finished: the harness's first estimate (offbench.checking.estimate_seconds),
     # from the speed each learner declares (AlgoEntry.frames_per_second).
@@ -79,6 +79,20 @@ def test_each_learner_is_estimated_from_its_own_frames_per_second():
     assert times.seconds(fixed[1].cell.run_id) == pytest.approx(2.0)
 
 
+def test_a_copied_seed_is_expected_to_take_no_time_and_teaches_nothing():
+    from offbench.progress import COPY_SECONDS
+
+    source, copy = (_checked("calibrated", s) for s in (0, 1))
+    other = _checked("calibrated", 0, "Faces-Staged-v0")
+    times = CellTimes([source, copy, other])
+    assert times.prior(copy.cell.run_id) == times.seconds(copy.cell.run_id) == COPY_SECONDS
+    assert times.seconds(source.cell.run_id) == times.prior(source.cell.run_id) > COPY_SECONDS
+    times.finished(copy.cell.run_id, COPY_SECONDS, None)
+    assert not times.measured  # a copy's time says nothing of the policy's
+    times.finished(source.cell.run_id, 30.0, None)
+    assert times.seconds(other.cell.run_id) == pytest.approx(30.0) and times.seconds(copy.cell.run_id) == COPY_SECONDS
+
+
 def test_a_declared_speed_must_be_a_positive_number():
     from offbench.contract import AlgoEntry, RegistrationError
 
@@ -88,7 +102,7 @@ def test_a_declared_speed_must_be_a_positive_number():
 
 
 def test_one_slow_heuristic_does_not_scale_every_other_one():
-    slow = [_checked("calibrated", s) for s in (0, 1)]
+    slow = [_checked("calibrated", 0, env_id) for env_id in ("Faces-v0", "Faces-Staged-v0")]
     fixed = [_checked(algo) for algo in ("all-cloud", "stream", "periodic")]
     ppo = [_checked("ppo", s, frames=1_000_000, time_limit=None) for s in (0, 1)]
     times = CellTimes([*slow, *fixed, *ppo])
@@ -157,9 +171,12 @@ def test_a_piped_run_prints_each_cell_with_the_count_and_resumed_cells_count_at_
     assert code == 0
     cells = _cell_lines(lines)
     assert [(int(m[1]), int(m[2])) for m in cells] == [(k, 6) for k in range(1, 7)]
-    assert all(re.fullmatch(r"done in \d+\.\d s  \(\d:\d\d:\d\d elapsed, about \d+ (s|min) left\)", m[4])
+    # all-cloud's results do not depend on the seed: its seed 1 copies seed 0's table.
+    done = r"(done in \d+\.\d s|copied from Faces-v0__all-cloud__seed0\S* \(its results do not depend on the seed\))"
+    assert all(re.fullmatch(done + r"  \(\d:\d\d:\d\d elapsed, about \d+ (s|min) left\)", m[4])
                for m in cells[:-1]), lines
-    assert re.fullmatch(r"done in \d+\.\d s  \(\d:\d\d:\d\d elapsed\)", cells[-1][4])
+    assert re.fullmatch(done + r"  \(\d:\d\d:\d\d elapsed\)", cells[-1][4])
+    assert sum(m[4].startswith("copied from") for m in cells) == 1
     first = next(i for i, line in enumerate(lines) if line.startswith("6 cells to run, about "))
     assert first < lines.index(cells[0][0])
     assert lines[-1] == f"report not written (--no-report); write it with: offbench report {out}"
@@ -317,7 +334,7 @@ def test_documented_commands_work_after_the_readme_commands(tmp_path, capsys, mo
     assert _offbench(shlex.split(README_RUN.split("&&")[1])) == 0
     lines = capsys.readouterr().out.splitlines()
     cells = _cell_lines(lines)
-    assert cells and all(m[4].startswith("done in") for m in cells)
+    assert cells and all(m[4].startswith(("done in", "copied from")) for m in cells)
     assert lines[-1].startswith("report of every finished run in results/default: results/default/report/index.html")
     assert all((tmp_path / "results" / "default" / "report" / name).is_file() for name in REPORT_FILES)
 

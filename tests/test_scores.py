@@ -194,7 +194,9 @@ def baseline_grid(tmp_path_factory):
 @pytest.mark.slow
 def test_ranking_by_score_is_ranking_by_mean_return_on_the_default_grid(baseline_grid):
     table = scores.summary_table(baseline_grid.episodes, baseline_grid.runs, reps=REPS)
-    assert set(table["env_id"]) == {"Faces-v0", "Faces-Staged-v0"}
+    from offbench.grid import DEFAULT_ENVS
+
+    assert set(table["env_id"]) == set(DEFAULT_ENVS)
     assert table.groupby("env_id")["algo"].nunique().min() >= 10
     _ranks_agree(table)
     for _, block in table.groupby(scores.BLOCK_KEYS):
