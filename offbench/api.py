@@ -345,12 +345,13 @@ def execute(
     progress: bool = False,
     on_done: Callable[[CellOutcome], None] | None = None,
     on_start: Callable[[Cell], None] | None = None,
+    share_seeds: bool = True,
 ) -> RunResult:
     """Run a checked plan and collect its episodes (``on_start`` is called with each cell as it
-    starts, ``on_done`` with each outcome as it completes)."""
+    starts, ``on_done`` with each outcome as it completes; ``share_seeds`` as in :func:`run`)."""
     outcomes = run_grid(
         plan.cells, plan.out, workers=plan.workers, resume=resume, on_done=on_done, progress=progress,
-        executor=plan.executor, address=plan.address, on_start=on_start,
+        executor=plan.executor, address=plan.address, on_start=on_start, share_seeds=_flag("share_seeds", share_seeds),
     )
     frames = []
     for outcome in outcomes:
@@ -374,6 +375,7 @@ def run(
     references: bool = True,
     executor: str = "local",
     address: str | None = None,
+    share_seeds: bool = True,
     **overrides: Any,
 ) -> RunResult:
     """Run a grid, exactly as ``offbench run`` does.
@@ -392,6 +394,9 @@ def run(
         executor: ``"local"`` (this process, or ``workers`` local processes) or ``"ray"`` (each
             cell a Ray task; needs the ``ray`` extra).
         address: with ``"ray"``, an existing cluster (``"auto"``); None starts a local Ray.
+        share_seeds: evaluate a seed-invariant policy (``AlgoEntry.seed_invariant``: every
+            built-in heuristic but ``random``, and the oracle) once per env and options, and give
+            its other seeds a copy of that table (:mod:`offbench.sharing`); False runs every cell.
         **overrides: the CLI's flags as keywords: ``envs``, ``algos``, ``seeds``, ``out``,
             ``workers``, ``num_traces``, ``budget_fracs``, ``trials``, ``frames``,
             ``time_limit``, ``quick``, ``env_options`` (a dict), ``algo_options``
@@ -405,8 +410,8 @@ def run(
         For bad input, before any work starts: ``GridError``, ``OptionError``,
         ``UnknownIdError``, ``BrokenEntryError``, ``GridTooLargeError`` or ``ValueError``.
     """
-    _check_call(overrides, {"resume": resume, "progress": progress}, executor, address)
+    _check_call(overrides, {"resume": resume, "progress": progress, "share_seeds": share_seeds}, executor, address)
     if on_done is not None and not callable(on_done):
         raise GridError(f"on_done must be a function of one outcome, got {on_done!r}")
     checked = plan(grid, yes=yes, references=references, executor=executor, address=address, **overrides)
-    return execute(checked, resume=resume, progress=progress, on_done=on_done)
+    return execute(checked, resume=resume, progress=progress, on_done=on_done, share_seeds=share_seeds)

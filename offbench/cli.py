@@ -261,14 +261,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
         console.print(f"executor: ray, on {where}; every node must see {plan.out}")
     elif plan.workers > 1 and len(plan.cells) > 1:
         console.print(f"{min(plan.workers, len(plan.cells))} worker processes, longest cells first")
-    display = RunProgress(console, plan.cells, workers=plan.workers, quiet=args.quiet)
+    display = RunProgress(console, plan.cells, workers=plan.workers, quiet=args.quiet,
+                          share_seeds=not args.no_share_seeds)
     # Training's own bars (tqdm, on stderr) only where no live display shares the terminal.
     progress_bars = (not display.live and not args.quiet and plan.workers == 1 and plan.executor == "local"
                      and sys.stderr.isatty())
     started = time.perf_counter()
     with display:
         result = api.execute(plan, resume=not args.no_resume, progress=progress_bars, on_done=display.done,
-                             on_start=display.start)
+                             on_start=display.start, share_seeds=not args.no_share_seeds)
     console.print(f"finished in {time.perf_counter() - started:.1f} s; results in {plan.out}/")
     _print_summary(console, result, requested)
     drift = version_drift(library_versions(), "this run")
@@ -426,6 +427,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--env-opt", action="append", metavar="KEY=VALUE", help="env option, e.g. reward=paper-text")
     run.add_argument("--algo-opt", action="append", metavar="ALGO.KEY=VALUE", help="algorithm option, e.g. threshold.step=0.1")
     run.add_argument("--no-resume", action="store_true", help="rerun cells that already finished")
+    run.add_argument("--no-share-seeds", action="store_true",
+                     help="run every seed of a policy whose results do not depend on the seed (by default its "
+                     "lowest seed runs and the others copy that table)")
     run.add_argument("--yes", action="store_true", help="confirm a grid of more than 1,000 cells or a sweep of more than 1,000 candidates")
     run.add_argument("--quiet", action="store_true", help="no progress display or per-cell lines (failures still print)")
     run.add_argument("--no-report", action="store_true",

@@ -99,12 +99,13 @@ class CellTimes:
 
     Args:
         items: the run's cells (checked cells carry their resolved algorithm config).
+        share_seeds: whether the run copies seed-invariant cells (copies take no time).
     """
 
-    def __init__(self, items: Sequence[Cell | CheckedCell]) -> None:
+    def __init__(self, items: Sequence[Cell | CheckedCell], *, share_seeds: bool = True) -> None:
         self._cells = {cell_of(item).run_id: _expected(item) for item in items}
         # A seed-invariant policy's other seeds copy its first one's table (offbench.sharing).
-        self._copies = {cell_of(items[i]).run_id for i in plan_sharing(items)}
+        self._copies = {cell_of(items[i]).run_id for i in plan_sharing(items)} if share_seeds else set()
         self._measured: list[_Measured] = []
 
     @property
@@ -199,6 +200,7 @@ class RunProgress:
         live: keep a live display (default: when the console is a terminal).
         quiet: show nothing but the lines of failed cells.
         clock: the time source (seconds).
+        share_seeds: whether the run copies seed-invariant cells (:mod:`offbench.sharing`).
     """
 
     def __init__(
@@ -210,10 +212,11 @@ class RunProgress:
         live: bool | None = None,
         quiet: bool = False,
         clock: Callable[[], float] = time.monotonic,
+        share_seeds: bool = True,
     ) -> None:
         self.console = console
         self.total = len(items)
-        self.times = CellTimes(items)
+        self.times = CellTimes(items, share_seeds=share_seeds)
         ids = [cell_of(item).run_id for item in items]
         # The executors start the longest expected cells first (offbench.checking.dispatch_order).
         self._order = sorted(ids, key=lambda run_id: -self.times.prior(run_id))

@@ -135,3 +135,31 @@ def test_the_claim_check_tells_a_seeded_policy_apart(tmp_path):
     outcomes = run_grid(_cells("Faces-v0", ("random",), (0, 5)), tmp_path, share_seeds=False)
     first, second = (pd.read_parquet(o.run_dir / "episodes.parquet").drop(columns=["run_id", "seed"]) for o in outcomes)
     assert not first.equals(second)
+
+
+def test_the_cli_copies_by_default_and_runs_every_seed_with_no_share_seeds(tmp_path, capsys):
+    from offbench.cli import main
+
+    args = ["run", "--env", "Faces-v0", "--algo", "threshold", "--seeds", "0,1", "--num-traces", "2", "--trials", "1",
+            "--budget-fracs", "0.5", "--workers", "1", "--no-report"]
+    assert main([*args, "--out", str(tmp_path / "a")]) == 0
+    out = capsys.readouterr().out
+    assert out.count("copied from Faces-v0__threshold__seed0") == 1
+    assert main([*args, "--out", str(tmp_path / "b"), "--no-share-seeds"]) == 0
+    out = capsys.readouterr().out
+    assert "copied from" not in out and out.count("Faces-v0__threshold__seed1") == 1
+    tables = [pd.read_parquet(next((tmp_path / d).glob("Faces-v0__threshold__seed1*/episodes.parquet"))) for d in "ab"]
+    pd.testing.assert_frame_equal(*tables)
+    # The report counts a copy as a run of the tables, not as a run's time.
+    assert main(["report", str(tmp_path / "a")]) == 0
+    holdings = (tmp_path / "a" / "report" / "README.md").read_text()
+    assert "- 4 finished runs," in holdings and "the wall times of the 3 runs add up to" in holdings
+    assert "1 more run copied the table of a policy's first seed" in holdings
+
+
+def test_share_seeds_must_be_a_bool(tmp_path):
+    from offbench import api
+    from offbench.grid import GridError
+
+    with pytest.raises(GridError, match="share_seeds must be True or False"):
+        api.run(envs=["Faces-v0"], algos=["threshold"], out=tmp_path, share_seeds="no")

@@ -69,12 +69,15 @@ def _training_lines(runs: dict[str, dict[str, Any]], names: dict[str, str]) -> l
 
 def _time_line(runs: dict[str, dict[str, Any]]) -> str | None:
     """The runs' wall time together, and from the first run's start to the last one's end."""
-    totals, spans = [], []
+    totals, spans, copies = [], [], 0
     for run in runs.values():
         total = _number((run.get("timings") or {}).get("total_s"))
         if total is None:
             continue
-        totals.append(total)
+        if run.get("shared_from"):
+            copies += 1  # another seed's table, copied (offbench.sharing): its time is not a run's
+        else:
+            totals.append(total)
         try:
             start = datetime.strptime(str(run.get("started")), "%Y-%m-%dT%H:%M:%S%z").timestamp()
         except ValueError:
@@ -84,7 +87,10 @@ def _time_line(runs: dict[str, dict[str, Any]]) -> str | None:
         return None
     text = (f"time: the wall times of the {_plural(len(totals), 'run')} add up to {_duration(sum(totals))} "
             f"(each run {_span(totals, ' s', 1)})")
-    if len(spans) == len(totals):
+    if copies:
+        text += (f"; {_plural(copies, 'more run')} copied the table of a policy's first seed, as its results do "
+                 "not depend on the seed")
+    if len(spans) == len(totals) + copies:
         first, last = min(s for s, _ in spans), max(e for _, e in spans)
         text += (f"; from the first run's start to the last run's end, {_duration(last - first)} "
                  "(the benchmark's wall time when it ran in one go)")
