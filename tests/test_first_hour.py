@@ -389,7 +389,10 @@ def test_reports_readme_gives_the_figures_of_the_committed_reports():
         assert (held["policies"], held["runs"], held["episodes"]) == (policies, int(runs), int(episodes.replace(",", ""))), name
         stated = {algo: int(value.replace(",", "")) for algo, value in re.findall(r"([a-z][a-z0-9-]*) (\d{1,3}(?:,\d{3})+)", bullet)
                   if algo in algo_registry.ids()}
-        assert all(len(values) == 1 for values in held["frames"].values()), (name, held["frames"])  # the same on both envs
+        # The same budget on every env: whole batches of it, so a per-env batch size (a tuned
+        # override) moves the frames trained by less than one batch.
+        assert all(max(values) - min(values) < 0.01 * min(values) for values in held["frames"].values()), (
+            name, held["frames"])
         assert stated == {algo: min(values) for algo, values in held["frames"].items()}, name
         # A report written with its own README.md must agree with its leaderboard.
         readme = ROOT / "reports" / name / "README.md"
