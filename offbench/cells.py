@@ -9,16 +9,17 @@ into :class:`CheckedCell` (a cell with its resume fingerprint), and every run of
 from __future__ import annotations
 
 import hashlib
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from offbench.errors import one_line
 from offbench.evaluation import EvalProtocol
-from offbench.provenance import canonical_json
+from offbench.provenance import canonical_json, versions
 from offbench.schema import RUN_FILE
 
-__all__ = ["Cell", "CellOutcome", "CheckedCell", "cell_from_run", "cell_of"]
+__all__ = ["Cell", "CellOutcome", "CheckedCell", "cell_from_run", "cell_of", "run_header"]
 
 
 @dataclass(frozen=True)
@@ -130,3 +131,15 @@ def cell_from_run(run: dict[str, Any]) -> Cell:
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{RUN_FILE} does not describe a cell ({one_line(exc)})") from None
+
+
+def run_header(cell: Cell, fingerprint: dict[str, Any], started: float) -> dict[str, Any]:
+    """The first entries of a cell's ``run.json``: its id, config, fingerprint, versions and start."""
+    return {
+        "run_id": cell.run_id,
+        "config": cell.config(),
+        "config_hash": cell.config_hash(),
+        "fingerprint": fingerprint,
+        "versions": versions(),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(started)),
+    }

@@ -28,14 +28,13 @@ import pandas as pd
 
 from offbench.atomic import atomic_write_json
 from offbench.building import resolve_algo_config
-from offbench.cells import Cell, CellOutcome, CheckedCell, cell_from_run, cell_of
+from offbench.cells import Cell, CellOutcome, CheckedCell, cell_from_run, cell_of, run_header
 from offbench.checking import LARGE, GridTooLargeError, cell_fingerprint, check_cells, dispatch_order
 from offbench.context import build_context, build_policy, episodes_table
 from offbench.contract import AlgoEntry
 from offbench.errors import one_line
 from offbench.executors import EXECUTORS, make_executor, quiet_torchrl
 from offbench.grid import quick_train
-from offbench.provenance import versions
 from offbench.registry import algo_registry
 from offbench.results import atomic_write_parquet, file_sha256, read_run
 from offbench.resume import verify_episodes, why_stale
@@ -121,14 +120,7 @@ def _run_cell(cell: Cell, out_dir: Path, *, resume: bool, progress: bool, finger
 
     staging = staging_dir(out_dir, cell.run_id)
     timings: dict[str, float] = {}
-    record: dict[str, Any] = {
-        "run_id": cell.run_id,
-        "config": cell.config(),
-        "config_hash": cell.config_hash(),
-        "fingerprint": fingerprint,
-        "versions": versions(),
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(started)),
-    }
+    record: dict[str, Any] = run_header(cell, fingerprint, started)
     try:
         entry = algo_registry.get(cell.algo)
         algo_config = resolve_algo_config(entry, cell.algo_options, cell.env_id)

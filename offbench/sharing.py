@@ -27,8 +27,8 @@ import numpy as np
 import pandas as pd
 
 from offbench.atomic import atomic_write_json
-from offbench.cells import Cell, CheckedCell, cell_of
-from offbench.provenance import canonical_json, versions
+from offbench.cells import Cell, CheckedCell, cell_of, run_header
+from offbench.provenance import canonical_json
 from offbench.registry import algo_registry
 from offbench.results import atomic_write_parquet, file_sha256, read_run
 from offbench.resume import verify_episodes
@@ -98,12 +98,7 @@ def write_copy(source_dir: Path, cell: Cell, fingerprint: dict[str, Any], out_di
     atomic_write_parquet(staging / EPISODES_FILE, table)
     record = {
         **{k: v for k, v in source.items() if k not in ("timings", "shared_from")},
-        "run_id": cell.run_id,
-        "config": cell.config(),
-        "config_hash": cell.config_hash(),
-        "fingerprint": fingerprint,
-        "versions": versions(),
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(started)),
+        **run_header(cell, fingerprint, started),
         "episodes_sha256": file_sha256(staging / EPISODES_FILE),
         "episodes": len(table),
         "shared_from": {"run_id": source["run_id"], "episodes_sha256": source["episodes_sha256"]},
