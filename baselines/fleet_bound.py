@@ -280,6 +280,11 @@ def _fleet_episodes(rows, budgets, link_keys) -> tuple[torch.Tensor, torch.Tenso
     return rows, budgets, torch.as_tensor(link_keys, dtype=torch.int64)
 
 
+def _robot_subset(episodes: RobotEpisodes, index: torch.Tensor) -> RobotEpisodes:
+    """The robot-episodes ``index`` of ``episodes``."""
+    return RobotEpisodes(**{name: getattr(episodes, name)[index] for name in RobotEpisodes.__dataclass_fields__})
+
+
 def fleet_bound(env: FleetEnv, rows: torch.Tensor, budgets: torch.Tensor, link_keys: torch.Tensor,
                 prices: tuple[float, ...] = PRICE_GRID) -> FleetBound:
     """Upper bounds on the hindsight optimum of fleet episodes (the sum of the robots' returns).
@@ -290,7 +295,9 @@ def fleet_bound(env: FleetEnv, rows: torch.Tensor, budgets: torch.Tensor, link_k
         budgets: ``[F, N]`` (or ``[F]``) cloud queries allowed.
         link_keys: ``[F]`` the fleets' link keys.
         prices: fractions of ``alpha * T / (smallest wire bytes)`` to try (0 included: the
-            decoupled relaxation).
+            decoupled relaxation), in increasing order; a fleet's search stops at the first price
+            that improves none of its episodes, which by convexity leaves the minimum over the
+            grid unchanged.
     """
     rows, budgets, keys = _fleet_episodes(rows, budgets, link_keys)
     F, N = rows.shape
@@ -306,17 +313,33 @@ def fleet_bound(env: FleetEnv, rows: torch.Tensor, budgets: torch.Tensor, link_k
     best = torch.full((F,), math.inf, dtype=torch.float64)
     best_price = torch.zeros(F, dtype=torch.float64)
     decoupled = None
-    for fraction in prices:
-        price = fraction * top  # [U]
+    # The bound as a function of the price is convex (a maximum of affine functions of the price,
+    # plus price * C), so over increasing prices it decreases, then only increases: a fleet whose
+    # episodes all failed to improve at one price has its minimum over the grid already.
+    active = torch.ones(U, dtype=torch.bool)
+    for fraction in sorted(float(p) for p in prices):
+        live = active.nonzero().squeeze(1)
+        if live.numel() == 0:
+            break
+        position = torch.full((U,), -1, dtype=torch.int64)
+        position[live] = torch.arange(live.numel())
+        price = fraction * top[live]  # [L]
+        robots = (live[:, None] * N + torch.arange(N)).reshape(-1)
         values = relaxed_values(
-            episodes, env.bank.num_classes, env.reward_model, price.repeat_interleave(N), int(budgets.max()),
-        ).reshape(U, N, -1)
-        mine = values[which].gather(2, budgets.unsqueeze(-1)).squeeze(-1).sum(1) + (price * capacity)[which]
+            _robot_subset(episodes, robots), env.bank.num_classes, env.reward_model, price.repeat_interleave(N),
+            int(budgets.max()),
+        ).reshape(live.numel(), N, -1)
+        mine_f = active[which]  # [F]: the episodes of the fleets still searched
+        at = position[which[mine_f]]
+        mine = values[at].gather(2, budgets[mine_f].unsqueeze(-1)).squeeze(-1).sum(1) + (price * capacity[live])[at]
         if fraction == 0.0:
-            decoupled = mine
-        better = mine < best
-        best = torch.where(better, mine, best)
-        best_price = torch.where(better, price[which], best_price)
+            decoupled = torch.full((F,), math.inf, dtype=torch.float64)
+            decoupled[mine_f] = mine
+        better = torch.zeros(F, dtype=torch.bool)
+        better[mine_f] = mine < best[mine_f]
+        best[better] = mine[better[mine_f]]
+        best_price[better] = price[at][better[mine_f]]
+        active = torch.zeros(U, dtype=torch.bool).index_fill_(0, which[better], True) & active
     return FleetBound(bound=best, price=best_price, decoupled=decoupled if decoupled is not None else best)
 
 

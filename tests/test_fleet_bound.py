@@ -16,6 +16,7 @@ import torch
 
 from offbench.baselines.fleet import PerRobot, StaggeredPolicy
 from offbench.baselines.fleet_bound import (
+    PRICE_GRID,
     RobotEpisodes,
     alone_plans,
     feasible_fleet_returns,
@@ -178,3 +179,28 @@ def test_an_episode_bound_depends_on_its_inputs_only() -> None:
     alone2 = fleet_bound(env, rows, torch.tensor([2]), key)
     assert float(both.bound[0]) == float(alone4.bound[0]) and float(both.bound[1]) == float(alone2.bound[0])
     assert float(both.price[0]) == float(alone4.price[0])
+
+
+def test_the_price_search_stops_early_and_finds_the_grids_minimum(monkeypatch) -> None:
+    """The bound is convex in the price, so stopping a fleet's search at the first price that improves
+    none of its episodes gives the minimum over the whole grid, with fewer solves."""
+    import offbench.baselines.fleet_bound as module
+
+    env = make_lidar_fleet(3, num_envs=12, split="test", **TINY_LIDAR)
+    rows = torch.arange(12 * 3).reshape(12, 3) % env.bank.num_traces
+    budgets = torch.tensor([2, 4, 10, 20] * 3)
+    keys = torch.arange(12, dtype=torch.int64) * 31 + 1
+    solved = []
+    real = module.relaxed_values
+    monkeypatch.setattr(module, "relaxed_values", lambda episodes, *a, **k: solved.append(len(episodes.label)) or
+                        real(episodes, *a, **k))
+    bound = fleet_bound(env, rows, budgets, keys)
+    searched = sum(solved)
+    each = torch.stack([fleet_bound(env, rows, budgets, keys, prices=(p,)).bound for p in PRICE_GRID])
+    assert torch.equal(bound.bound, each.min(0).values)
+    assert searched < len(PRICE_GRID) * len(torch.unique(torch.cat([rows, keys[:, None]], 1), dim=0)) * 3
+    # The tiny fleets too, where a price tightens the bound below the decoupled one.
+    for instance in (0, 2, 5, 6, 9, 16, 21, 22):
+        env, rows, budgets, key, _ = _tiny(instance)
+        every = min(float(fleet_bound(env, rows, budgets, key, prices=(p,)).bound[0]) for p in PRICE_GRID)
+        assert float(fleet_bound(env, rows, budgets, key).bound[0]) == every, instance
