@@ -24,7 +24,7 @@ from tensordict.nn import TensorDictModuleBase
 from offbench.baselines.heuristics import QUERY_CLOUD, QUERY_ROBOT, REUSE_CLOUD, HeuristicPolicy
 from offbench.envs.fleet.env import FLEET_GROUP, FleetEnv
 
-__all__ = ["PerRobot", "StaggeredPolicy", "fleet_returns"]
+__all__ = ["PerRobot", "StaggeredPolicy", "fleet_returns", "calibrated_per_robot"]
 
 
 class PerRobot(TensorDictModuleBase):
@@ -101,3 +101,32 @@ def fleet_returns(env: FleetEnv, policy: Any, rows: torch.Tensor, budgets: torch
                 totals.index_add_(0, episode[live], reward[live])
     env.clear_schedule()
     return totals
+
+
+def calibrated_per_robot(env: FleetEnv, env_id: str = "Lidar-Shared-v0", **options: Any) -> PerRobot:
+    """``calibrated`` on every robot of a LIDAR fleet, fitted and tuned as on the single-robot scenario.
+
+    Its error models and the link's delay law are fitted on ``env_id``'s train split and its two
+    settings swept on that scenario's val split (the fleet's traces are that scenario's, so the
+    situations a robot meets are the same; the delay law is the single robot's, with exogenous
+    cross-traffic where the fleet has its own robots), exactly as the single-robot entry builds
+    it; then the fitted policy acts on each robot of ``env``. ``options`` are ``env_id``'s (the
+    ones ``env`` was made with).
+
+    Returns:
+        The fleet policy; ``.policy.tuning`` says what the fit and the sweep chose.
+    """
+    import offbench
+    from offbench.baselines.calibrated import CALIBRATED
+    from offbench.contract import BuildContext
+    from offbench.evaluation import EvalProtocol
+
+    def make_env(*, split: str = "train", num_envs: int = 1, seed: int | None = None, **extra: Any) -> Any:
+        if split not in ("train", "val"):
+            raise ValueError(f"calibrated_per_robot reads the train and val splits only, not {split!r}")
+        return offbench.make_env(env_id, split=split, num_envs=num_envs, seed=0 if seed is None else seed,
+                                 **{**options, **extra})
+
+    ctx = BuildContext(env_id=env_id, env=env, seed=0, config=dict(CALIBRATED.defaults), make_env=make_env,
+                       protocol=EvalProtocol(), entry=CALIBRATED)
+    return PerRobot(CALIBRATED.build(ctx))

@@ -6,7 +6,8 @@
 Protocol: 100 fleet episodes per size on the test traces (robot i of episode j replays test trace
 (j + 7 i) mod 100), budget fraction 0.5 for every robot, link keys 0..99. Settings are chosen on
 the val traces the same way (periodic's period in 1..12, on-change's threshold in 0..0.5 by 0.05,
-with the best mean val return), never on test. Returns are per robot and episode (the fleet's
+with the best mean val return), never on test; calibrated on each robot is fitted on the
+single-robot Lidar-Shared-v0's train split and swept on its val split (calibrated_per_robot). Returns are per robot and episode (the fleet's
 return divided by its robots), so sizes compare; the all-robot row is the floor. A second table
 gives each policy's goodput (cloud answers the fleet received per step) and Jain's fairness index
 over the robots' answers (offbench.baselines.fleet_tables.fleet_summary) on the same test episodes.
@@ -48,7 +49,7 @@ def main() -> None:
     torch.set_num_threads(1)
 
     from offbench.algorithms.fleet_ppo import FleetPPOConfig, train_fleet_ppo
-    from offbench.baselines.fleet import PerRobot, StaggeredPolicy
+    from offbench.baselines.fleet import PerRobot, StaggeredPolicy, calibrated_per_robot
     from offbench.baselines.heuristics import AllRobotPolicy, BudgetAwarePolicy
     from offbench.baselines.link_policies import OnChangePolicy, PeriodicPolicy, StreamPolicy
     from offbench.envs.fleet import make_lidar_fleet
@@ -79,6 +80,11 @@ def main() -> None:
         for name, make in makers.items():
             key = name.split(" (")[0]
             record(key, _test_figures(test, PerRobot(make(test)), *t_eps), name.split(" (")[1][:-1] if "(" in name else "")
+        # calibrated on each robot: fitted on the single-robot scenario's train split, swept on its val split.
+        calibrated = calibrated_per_robot(test)
+        chosen = calibrated.policy.tuning["parameters"]
+        record("calibrated", _test_figures(test, calibrated, *t_eps),
+               f"multiplier {chosen['cost_multiplier']:g}, slack {chosen['pace_slack']:g} on val")
         if args.learners:
             for centralized in (True, False):
                 train = make_lidar_fleet(robots, num_envs=max(1, 1024 // robots), split="train")

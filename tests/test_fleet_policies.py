@@ -61,3 +61,20 @@ def test_staggered_robots_take_turns() -> None:
 def test_per_robot_refuses_what_is_not_a_heuristic() -> None:
     with pytest.raises(TypeError, match="HeuristicPolicy"):
         PerRobot(torch.nn.Linear(2, 2))
+
+
+def test_calibrated_runs_on_each_robot_fitted_and_tuned_off_the_test_split() -> None:
+    from offbench.baselines.fleet import calibrated_per_robot
+    from offbench.envs.fleet import make_lidar_fleet
+
+    tiny = {"drives": {"fit": 3, "train": 1, "val": 1, "test": 1}, "drive_steps": 60, "horizon": 20, "eval_stride": 20}
+    env = make_lidar_fleet(3, num_envs=4, split="test", **tiny)
+    policy = calibrated_per_robot(env, **tiny)
+    tuning = policy.policy.tuning
+    assert set(tuning["parameters"]) == {"cost_multiplier", "pace_slack"} and tuning["validation_returns"]
+    env.set_schedule(torch.arange(12).reshape(4, 3) % env.bank.num_traces, torch.tensor([2, 5, 10, 20]),
+                     link_keys=torch.arange(4, dtype=torch.int64))
+    rollout = env.rollout(env.horizon, policy, break_when_any_done=False)  # PerRobot refuses a masked action
+    info = rollout["next", FLEET_GROUP, "info"]
+    assert not bool(info["masked"].any()) and bool(rollout["next", "done"][:, -1].all())
+    assert bool((info["cloud_query"].sum(1) <= torch.tensor([2, 5, 10, 20])[:, None]).all())
