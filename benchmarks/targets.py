@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 
+import pandas as pd
+
 import offbench
 from offbench.verdict import verdict_table
 
@@ -25,7 +27,10 @@ def main() -> None:
     parser.add_argument("results", help="a results directory")
     args = parser.parse_args()
     results = offbench.load_results(args.results)
-    table = verdict_table(results.episodes, results.runs)
+    episodes, notes = _complete_blocks(results.episodes)
+    if episodes.empty:
+        raise SystemExit(f"targets: no block of {args.results} has both all-robot and oracle runs yet")
+    table = verdict_table(episodes, results.runs)
     print("| scenario | best learner (IQM [95% CI]) | best heuristic (IQM [95% CI]) | separated | "
           "a heuristic beats all-robot | constant learner runs |")
     print("| --- | --- | --- | --- | --- | --- |")
@@ -35,6 +40,30 @@ def main() -> None:
         heuristic = f"{row.best_heuristic} {_interval(row.heuristic_iqm, row.heuristic_iqm_low, row.heuristic_iqm_high)}"
         print(f"| {label} | {learner} | {heuristic} | {'yes' if row.separated else 'no'} | "
               f"{'yes' if row.heuristic_beats_robot else 'no'} | {row.constant_learners or 'none'} |")
+    for note in notes:
+        print(f"- {note}")
+
+
+def _complete_blocks(episodes):
+    """The episodes of the blocks that can be scored, and a line for each block left out or partial.
+
+    A block without all-robot or oracle runs (a grid still running) cannot be normalised and is left
+    out; a block whose policies have run on different numbers of seeds is kept and said.
+    """
+    keys = ["env_id", "env_config", "protocol"]
+    keep, notes = [], []
+    for block, frame in episodes.groupby(keys, sort=True):
+        label = block[0] + (f" {block[1]}" if block[1] else "")
+        missing = [ref for ref in ("all-robot", "oracle") if ref not in set(frame["algo"])]
+        if missing:
+            notes.append(f"{label} left out: no {' or '.join(missing)} runs yet")
+            continue
+        keep.append(frame)
+        seeds = frame.groupby("algo")["seed"].nunique()
+        fewer = seeds[seeds < seeds.max()]
+        if len(fewer):
+            notes.append(f"{label} is partial: " + ", ".join(f"{a} {n} of {seeds.max()} seeds" for a, n in fewer.items()))
+    return (pd.concat(keep) if keep else episodes.iloc[0:0]), notes
 
 
 if __name__ == "__main__":

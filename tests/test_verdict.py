@@ -62,3 +62,19 @@ def test_missing_columns_are_named() -> None:
     episodes, _ = _grid(-30.0)
     with pytest.raises(ValueError, match=r"lacks column\(s\) \['decisions'\]"):
         constant_runs(episodes.drop(columns="decisions"))
+
+
+def test_the_targets_script_leaves_out_blocks_without_references_and_says_partial_ones() -> None:
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "targets.py"
+    spec = importlib.util.spec_from_file_location("targets_script", path)
+    targets = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(targets)
+    episodes, _ = _grid(-30.0)
+    running = _run("ppo", 0, -30.0).assign(env_id="F-v0", run_id="F-v0__ppo__seed0")  # a grid still running
+    partial = episodes[~((episodes["algo"] == "periodic") & (episodes["seed"] > 0))]
+    kept, notes = targets._complete_blocks(pd.concat([partial, running], ignore_index=True))
+    assert set(kept["env_id"]) == {"E-v0"}
+    assert notes == ["E-v0 is partial: periodic 1 of 3 seeds", "F-v0 left out: no all-robot or oracle runs yet"]
