@@ -43,6 +43,8 @@ __all__ = [
     "feasible_fleet_returns", "PRICE_GRID",
 ]
 
+#: Fleets (distinct traces and link key) whose relaxed problems are solved at once.
+BOUND_CHUNK = 8
 #: Prices tried, as fractions of the price at which no answer is worth its bytes (plus zero).
 PRICE_GRID = (0.0, *(2.0 ** -k for k in range(20, -1, -1)))
 
@@ -301,9 +303,19 @@ def fleet_bound(env: FleetEnv, rows: torch.Tensor, budgets: torch.Tensor, link_k
     """
     rows, budgets, keys = _fleet_episodes(rows, budgets, link_keys)
     F, N = rows.shape
-    T = env.horizon
     # Episodes that differ only in their budgets share one solve (the DP covers every budget).
     fleets, which = torch.unique(torch.cat([rows, keys[:, None]], dim=1), dim=0, return_inverse=True)
+    if fleets.shape[0] > BOUND_CHUNK:
+        # A few fleets at a time: each fleet's bound depends on its own inputs only, and the DP's
+        # tensors of many fleets at once outgrow the caches (slower per fleet, not only bigger).
+        parts = [torch.isin(which, torch.arange(i, min(i + BOUND_CHUNK, fleets.shape[0])))
+                 for i in range(0, fleets.shape[0], BOUND_CHUNK)]
+        out = [fleet_bound(env, rows[m], budgets[m], keys[m], prices) for m in parts]
+        bound, price, decoupled = (torch.empty(F, dtype=torch.float64) for _ in range(3))
+        for m, part in zip(parts, out):
+            bound[m], price[m], decoupled[m] = part.bound, part.price, part.decoupled
+        return FleetBound(bound=bound, price=price, decoupled=decoupled)
+    T = env.horizon
     U = fleets.shape[0]
     u_rows, u_keys = fleets[:, :N], fleets[:, N]
     episodes = robot_episodes(env, u_rows, u_keys)

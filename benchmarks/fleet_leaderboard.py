@@ -25,6 +25,9 @@ import torch
 
 from timing import load_average
 
+#: Fleet episodes whose feasible plans are made at once (their memory grows with it).
+CHUNK = 10
+
 
 def _episodes(env, count: int, frac: float):
     n = env.bank.num_traces
@@ -74,7 +77,10 @@ def main() -> None:
     bound = fleet_bound(test, *t_eps)
     bound_s = time.perf_counter() - tic
     tic = time.perf_counter()
-    feasible = feasible_fleet_returns(test, *t_eps)
+    # In chunks: the plans keep every step's decisions for every budget, state and episode.
+    rows_, budgets_, keys_ = t_eps
+    feasible = torch.cat([feasible_fleet_returns(test, rows_[i:i + CHUNK], budgets_[i:i + CHUNK], keys_[i:i + CHUNK])
+                          for i in range(0, args.episodes, CHUNK)])
     feasible_s = time.perf_counter() - tic
 
     rows = {}
