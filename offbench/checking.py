@@ -19,9 +19,17 @@ from typing import Any
 from offbench.building import check_env_options, make_env, resolve_algo_config
 from offbench.cells import Cell, CheckedCell, cell_of
 from offbench.contract import AlgoEntry
+from offbench.fleets import (
+    algos_for,
+    check_fleet_env_options,
+    envs_for,
+    get_algo_entry,
+    get_env_entry,
+    is_fleet,
+    make_fleet_env,
+)
 from offbench.options import OptionError
 from offbench.provenance import library_versions
-from offbench.registry import algo_registry, env_registry
 
 __all__ = [
     "check_cells",
@@ -58,7 +66,8 @@ class _EnvInputs:
         key = (cell.env_id, cell.env_config, cell.seed, split)
         if key not in self._digests:
             try:
-                env = make_env(cell.env_id, num_envs=1, seed=cell.seed, split=split, **cell.env_options)
+                build = make_fleet_env if is_fleet(cell.env_id) else make_env
+                env = build(cell.env_id, num_envs=1, seed=cell.seed, split=split, **cell.env_options)
             except (OptionError, ValueError, OSError, LookupError) as exc:
                 raise type(exc)(f"{cell.env_id} ({split} split): {exc}") from None
             bank = getattr(env, "bank", None)
@@ -82,8 +91,8 @@ def cell_fingerprint(cell: Cell, entry: AlgoEntry, algo_config: dict[str, Any], 
         algo_config: the resolved algorithm config.
         inputs: ``{split: digest}`` of every trace bank the cell uses.
     """
-    algo_source = algo_registry.source(cell.algo)
-    env_source = env_registry.source(cell.env_id)
+    algo_source = algos_for(cell.env_id).source(cell.algo)
+    env_source = envs_for(cell.env_id).source(cell.env_id)
     return {
         "cell": cell.config(),
         "algo_config": algo_config,
@@ -129,7 +138,7 @@ def dispatch_order(items: list[Cell | CheckedCell]) -> list[int]:
         item = items[i]
         cell = cell_of(item)
         try:
-            entry = algo_registry.get(cell.algo)
+            entry = get_algo_entry(cell.env_id, cell.algo)
         except Exception:  # an unknown or broken id fails in its cell, with its reason
             return 0.0
         try:
@@ -184,11 +193,12 @@ def check_cells(cells: Iterable[Cell], *, allow_large: bool = False, workers: in
     resolved: list[tuple[Cell, AlgoEntry, dict[str, Any]]] = []
     env_checked: set[tuple[str, str]] = set()
     for cell in cells:
-        env_registry.get(cell.env_id)
+        fleet = is_fleet(cell.env_id)
+        get_env_entry(cell.env_id)
         if (cell.env_id, cell.env_config) not in env_checked:
-            check_env_options(cell.env_id, cell.env_options)
+            (check_fleet_env_options if fleet else check_env_options)(cell.env_id, cell.env_options)
             env_checked.add((cell.env_id, cell.env_config))
-        entry = algo_registry.get(cell.algo)
+        entry = get_algo_entry(cell.env_id, cell.algo)
         resolved.append((cell, entry, resolve_algo_config(entry, cell.algo_options, cell.env_id)))
 
     estimate = sum(estimate_seconds(e, c) for _, e, c in resolved) / max(1, workers)

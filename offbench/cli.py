@@ -229,6 +229,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from offbench.progress import RunProgress, budget_lines
     from offbench.provenance import library_versions
     from offbench.published import version_drift
+    from offbench.fleets import fleet_algo_registry, fleet_env_registry, get_algo_entry, is_fleet
     from offbench.registry import algo_registry, env_registry
 
     quiet_torchrl()
@@ -246,12 +247,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
         f"offbench: {len(plan.cells)} cells ({len(grid.envs)} env(s) x {len(grid.algo_ids())} policies x "
         f"{len(grid.seeds)} seed(s), plus {n_refs} reference cell(s)) -> {plan.out}"
     )
-    for line in env_registry.refused() + algo_registry.refused():
+    for line in env_registry.refused() + algo_registry.refused() + fleet_env_registry.refused() + fleet_algo_registry.refused():
         console.print(f"  note: {line}")
     if "all" in grid.algos:
         for name, reason in sorted(algo_registry.broken().items()):
             console.print(f"  note: 'all' leaves out the broken algorithm {name!r}: {reason}")
-    learners = [a for a in grid.algo_ids() if algo_registry.get(a).learns]
+        if any(is_fleet(e) for e in grid.envs):
+            for name, reason in sorted(fleet_algo_registry.broken().items()):
+                console.print(f"  note: 'all' leaves out the broken fleet policy {name!r}: {reason}")
+    learners = [a for a in grid.algo_ids() if any(get_algo_entry(e, a).learns for e in grid.envs if a in grid.algo_ids(e))]
     if learners:
         for line in budget_lines(grid, learners):
             console.print(line, **_LINE)

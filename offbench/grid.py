@@ -41,7 +41,8 @@ from offbench.cells import Cell
 from offbench.contract import REFERENCE_IDS
 from offbench.evaluation import EvalProtocol
 from offbench.options import Option, OptionError
-from offbench.registry import algo_registry, env_registry
+from offbench.fleets import FLEET_REFERENCE_IDS, algos_for, get_algo_entry, get_env_entry, is_fleet
+from offbench.registry import algo_registry
 from offbench.threads import cell_thread_count
 
 __all__ = [
@@ -157,20 +158,39 @@ class Grid:
     out: str = "results"
     workers: int = 1
 
-    def algo_ids(self) -> list[str]:
-        """The algorithm ids with ``all`` expanded, in the given order, without duplicates."""
+    def algo_ids(self, env_id: str | None = None) -> list[str]:
+        """The algorithm ids with ``all`` expanded, in the given order, without duplicates: for
+        ``env_id``, ``all`` means every policy of its kind (single-robot or fleet,
+        :mod:`offbench.fleets`); without one, every id of any env of the grid."""
+        targets = [env_id] if env_id is not None else list(self.envs)
         ids: list[str] = []
         for algo in self.algos:
-            for item in algo_registry.ids() if algo == "all" else [algo]:
+            expanded = []
+            if algo == "all":
+                for target in targets:
+                    expanded += algos_for(target).ids()
+            else:
+                expanded = [algo]
+            for item in expanded:
                 if item not in ids:
                     ids.append(item)
         return ids
 
-    def train_options(self, algo: str) -> dict[str, Any]:
+    def train_options(self, algo: str, env_id: str | None = None) -> dict[str, Any]:
         """The training-budget options the learner ``algo`` gets in this grid: its quick budget
         (with ``budget = "quick"``), then the grid's ``[train]`` keys."""
-        base = quick_train(algo_registry.get(algo)) if self.budget == "quick" else {}
+        base = quick_train(self._entry(algo, env_id)) if self.budget == "quick" else {}
         return {**base, **self.train}
+
+    def _entry(self, algo: str, env_id: str | None) -> Any:
+        """``algo``'s entry for ``env_id``'s kind (without one: for the first env of the grid that
+        has it, else the single-robot registry's, which fails with suggestions)."""
+        if env_id is not None:
+            return get_algo_entry(env_id, algo)
+        for target in self.envs:
+            if algo in algos_for(target).ids():
+                return algos_for(target).get(algo)
+        return algo_registry.get(algo)
 
     def cells(self, *, with_references: bool = True) -> list[Cell]:
         """Every cell of the grid.
@@ -190,30 +210,31 @@ class Grid:
             if duplicates:
                 raise GridError(f"{name} lists {', '.join(duplicates)} more than once")
         for env_id in self.envs:
-            env_registry.get(env_id)
-        algos = self.algo_ids()
-        for algo in algos:
-            algo_registry.get(algo)
-        stray = sorted(set(self.algo_options) - set(algos))
+            get_env_entry(env_id)
+        per_env = {env_id: self.algo_ids(env_id) for env_id in self.envs}
+        for env_id, algos in per_env.items():
+            for algo in algos:
+                get_algo_entry(env_id, algo)
+        stray = sorted(set(self.algo_options) - {a for algos in per_env.values() for a in algos})
         if stray:
             raise GridError(f"algo_options given for {', '.join(stray)}, which the grid does not run")
         cells = []
-        for env_id in self.envs:
+        for env_id, algos in per_env.items():
             for algo in algos:
                 for seed in self.seeds:
                     cells.append(self._cell(env_id, algo, seed))
             if with_references:
-                for ref in REFERENCE_IDS:
+                for ref in FLEET_REFERENCE_IDS if is_fleet(env_id) else REFERENCE_IDS:
                     if ref not in algos:
                         cells.append(self._cell(env_id, ref, self.seeds[0]))
         return cells
 
-    def cell_algo_options(self, algo: str) -> dict[str, Any]:
-        """The algorithm options of ``algo``'s cells: a learner's training-budget options
-        (:meth:`train_options`), then the grid's options for ``algo``, which win."""
+    def cell_algo_options(self, algo: str, env_id: str | None = None) -> dict[str, Any]:
+        """The algorithm options of ``algo``'s cells (on ``env_id``): a learner's training-budget
+        options (:meth:`train_options`), then the grid's options for ``algo``, which win."""
         options = dict(self.algo_options.get(algo, {}))
-        if algo_registry.get(algo).learns:
-            options = {**self.train_options(algo), **options}
+        if self._entry(algo, env_id).learns:
+            options = {**self.train_options(algo, env_id), **options}
         return options
 
     def _cell(self, env_id: str, algo: str, seed: int) -> Cell:
@@ -222,7 +243,7 @@ class Grid:
             algo=algo,
             seed=int(seed),
             env_options=dict(self.env_options),
-            algo_options=self.cell_algo_options(algo),
+            algo_options=self.cell_algo_options(algo, env_id),
             protocol=self.protocol,
         )
 

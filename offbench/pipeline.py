@@ -31,11 +31,12 @@ from offbench.building import resolve_algo_config
 from offbench.cells import Cell, CellOutcome, CheckedCell, cell_from_run, cell_of, run_header
 from offbench.checking import LARGE, GridTooLargeError, cell_fingerprint, check_cells, dispatch_order
 from offbench.context import build_context, build_policy, episodes_table
+from offbench.fleet_eval import build_fleet_policy, fleet_context, fleet_episodes_table
 from offbench.contract import AlgoEntry
 from offbench.errors import one_line
 from offbench.executors import EXECUTORS, make_executor, quiet_torchrl
+from offbench.fleets import get_algo_entry, is_fleet
 from offbench.grid import quick_train
-from offbench.registry import algo_registry
 from offbench.results import atomic_write_parquet, file_sha256, read_run
 from offbench.resume import verify_episodes, why_stale
 from offbench.schema import EPISODES_FILE, FAILURE_FILE, RUN_FILE
@@ -122,12 +123,13 @@ def _run_cell(cell: Cell, out_dir: Path, *, resume: bool, progress: bool, finger
     timings: dict[str, float] = {}
     record: dict[str, Any] = run_header(cell, fingerprint, started)
     try:
-        entry = algo_registry.get(cell.algo)
+        entry = get_algo_entry(cell.env_id, cell.algo)
         algo_config = resolve_algo_config(entry, cell.algo_options, cell.env_id)
         record["algo_config"] = algo_config
+        fleet = is_fleet(cell.env_id)
         tic = time.perf_counter()
-        ctx = build_context(cell, entry, algo_config, progress)
-        policy = build_policy(cell, entry, ctx)
+        ctx = (fleet_context if fleet else build_context)(cell, entry, algo_config, progress)
+        policy = (build_fleet_policy if fleet else build_policy)(cell, entry, ctx)
         timings["build_s"] = time.perf_counter() - tic
         if entry.train is not None:
             record["train_budget"] = _train_budget(entry, cell, algo_config)
@@ -135,7 +137,7 @@ def _run_cell(cell: Cell, out_dir: Path, *, resume: bool, progress: bool, finger
             record["train"] = entry.train(ctx, policy, staging)
             timings["train_s"] = time.perf_counter() - tic
         tic = time.perf_counter()
-        episodes = episodes_table(cell, entry, ctx, policy)
+        episodes = (fleet_episodes_table if fleet else episodes_table)(cell, entry, ctx, policy)
         timings["eval_s"] = time.perf_counter() - tic
         atomic_write_parquet(staging / EPISODES_FILE, episodes)
         record["episodes_sha256"] = file_sha256(staging / EPISODES_FILE)
@@ -236,12 +238,13 @@ def reevaluate(run_dir: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     if run.get("status") != "ok" or not (run_dir / EPISODES_FILE).exists():
         raise ValueError(f"{run_dir} is not a finished run (status {run.get('status')!r})")
     cell = cell_from_run(run)
-    entry = algo_registry.get(cell.algo)
+    entry = get_algo_entry(cell.env_id, cell.algo)
     if not isinstance(run.get("algo_config"), dict):
         raise ValueError(f"{run_dir}/{RUN_FILE} has no algo_config")
-    ctx = build_context(cell, entry, dict(run["algo_config"]), progress=False)
+    fleet = is_fleet(cell.env_id)
+    ctx = (fleet_context if fleet else build_context)(cell, entry, dict(run["algo_config"]), progress=False)
     with torch_threads():
-        policy = build_policy(cell, entry, ctx)
+        policy = (build_fleet_policy if fleet else build_policy)(cell, entry, ctx)
         if entry.learns:
             if entry.load is None:
                 raise ValueError(f"{cell.algo} does not say how to load its weights (AlgoEntry.load)")
@@ -251,7 +254,7 @@ def reevaluate(run_dir: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
                 raise
             except Exception as exc:  # torch.load and load_state_dict raise many types
                 raise ValueError(f"{run_dir}: the saved weights cannot be loaded ({one_line(exc)})") from None
-        new = episodes_table(cell, entry, ctx, policy)
+        new = (fleet_episodes_table if fleet else episodes_table)(cell, entry, ctx, policy)
     try:
         stored = pd.read_parquet(run_dir / EPISODES_FILE)
     except Exception as exc:

@@ -34,7 +34,7 @@ from rich.table import Table
 from offbench.building import resolve_algo_config
 from offbench.cells import Cell, CellOutcome, CheckedCell, cell_of
 from offbench.checking import estimate_seconds
-from offbench.registry import algo_registry
+from offbench.fleets import get_algo_entry
 from offbench.results import read_run
 from offbench.schema import RUN_FILE
 from offbench.sharing import plan_sharing
@@ -74,7 +74,7 @@ class _Measured:
 def _expected(item: Cell | CheckedCell) -> _Expected:
     cell = cell_of(item)
     try:
-        entry = algo_registry.get(cell.algo)
+        entry = get_algo_entry(cell.env_id, cell.algo)
         if isinstance(item, CheckedCell):
             config = dict(item.fingerprint.get("algo_config") or {})
         else:
@@ -359,7 +359,7 @@ def budget_lines(grid: Any, learners: list[str]) -> list[str]:
     lines = [f"learning algorithms train with {head}:"]
     width = max(len(a) for a in learners)
     for algo in learners:
-        frames = sorted({_frames(grid, algo, env_id) for env_id in grid.envs}, key=str)
+        frames = sorted({_frames(grid, algo, env_id) for env_id in grid.envs if algo in grid.algo_ids(env_id)}, key=str)
         text = " or ".join(f"{_value(f)} frames" if f is not None else "frames unknown" for f in frames)
         own = [f"{algo}.{k}={_value(grid.algo_options[algo][k])}" for k in ("frames", "time_limit")
                if k in grid.algo_options.get(algo, {})]
@@ -370,6 +370,7 @@ def budget_lines(grid: Any, learners: list[str]) -> list[str]:
 def _frames(grid: Any, algo: str, env_id: str) -> Any:
     """The frames ``algo`` trains on ``env_id`` in this grid (its resolved config)."""
     try:
-        return resolve_algo_config(algo_registry.get(algo), grid.cell_algo_options(algo), env_id).get("frames")
+        return resolve_algo_config(get_algo_entry(env_id, algo), grid.cell_algo_options(algo, env_id),
+                                   env_id).get("frames")
     except Exception:  # a bad option is reported by the check of the grid, not here
         return grid.cell_algo_options(algo).get("frames")

@@ -14,6 +14,7 @@ from typing import Any
 import pandas as pd
 
 from offbench.cells import Cell
+from offbench.fleets import is_fleet
 from offbench.provenance import canonical_json
 from offbench.results import file_sha256
 from offbench.schema import EPISODE_COLUMNS, EPISODES_FILE, ID_COLUMNS, RUN_FILE
@@ -67,11 +68,22 @@ def verify_episodes(run_dir: Path, cell: Cell, run: dict[str, Any]) -> str | Non
         table = pd.read_parquet(path)
     except Exception as exc:  # pyarrow raises several types for a truncated file
         return f"cannot be read ({type(exc).__name__})"
-    missing = [c for c in (*ID_COLUMNS, *EPISODE_COLUMNS) if c not in table.columns]
-    if missing:
-        return f"lacks column(s) {', '.join(missing)}"
-    if len(table) != cell.protocol.num_episodes:
-        return f"has {len(table)} rows, the protocol plays {cell.protocol.num_episodes}"
+    if is_fleet(cell.env_id):
+        from offbench.fleet_eval import FLEET_TABLE_COLUMNS
+
+        missing = [c for c in FLEET_TABLE_COLUMNS if c not in table.columns]
+        if missing:
+            return f"lacks column(s) {', '.join(missing)}"
+        fleets, robots = table["fleet_episode"].nunique(), table["robot"].nunique()
+        if fleets != cell.protocol.num_episodes or len(table) != fleets * robots:
+            return (f"has {len(table)} rows over {fleets} fleet episodes, the protocol plays "
+                    f"{cell.protocol.num_episodes} fleet episodes of {robots} robots")
+    else:
+        missing = [c for c in (*ID_COLUMNS, *EPISODE_COLUMNS) if c not in table.columns]
+        if missing:
+            return f"lacks column(s) {', '.join(missing)}"
+        if len(table) != cell.protocol.num_episodes:
+            return f"has {len(table)} rows, the protocol plays {cell.protocol.num_episodes}"
     for column, value in (("run_id", cell.run_id), ("algo", cell.algo), ("env_id", cell.env_id)):
         if set(table[column].unique()) != {value}:
             return f"belongs to another run ({column} is not {value!r})"

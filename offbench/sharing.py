@@ -29,7 +29,7 @@ import pandas as pd
 from offbench.atomic import atomic_write_json
 from offbench.cells import Cell, CheckedCell, cell_of, run_header
 from offbench.provenance import canonical_json
-from offbench.registry import algo_registry
+from offbench.fleets import get_algo_entry
 from offbench.results import atomic_write_parquet, file_sha256, read_run
 from offbench.resume import verify_episodes
 from offbench.schema import EPISODES_FILE, RUN_FILE
@@ -45,9 +45,9 @@ def share_key(cell: Cell) -> str:
     return canonical_json(config)
 
 
-def _invariant(algo: str) -> bool:
+def _invariant(cell: Cell) -> bool:
     try:
-        return bool(algo_registry.get(algo).seed_invariant)
+        return bool(get_algo_entry(cell.env_id, cell.algo).seed_invariant)
     except Exception:  # an unknown id fails in its own cell, with its reason
         return False
 
@@ -58,7 +58,7 @@ def plan_sharing(items: Sequence[Cell | CheckedCell]) -> dict[int, int]:
     groups: dict[str, list[int]] = {}
     for i, item in enumerate(items):
         cell = cell_of(item)
-        if _invariant(cell.algo):
+        if _invariant(cell):
             groups.setdefault(share_key(cell), []).append(i)
     plan: dict[int, int] = {}
     for members in groups.values():
