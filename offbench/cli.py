@@ -226,10 +226,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from offbench import api
     from offbench.executors import quiet_torchrl
+    from offbench.fleets import fleet_algo_registry, fleet_env_registry, get_algo_entry, is_fleet
     from offbench.progress import RunProgress, budget_lines
     from offbench.provenance import library_versions
     from offbench.published import version_drift
-    from offbench.fleets import fleet_algo_registry, fleet_env_registry, get_algo_entry, is_fleet
     from offbench.registry import algo_registry, env_registry
 
     quiet_torchrl()

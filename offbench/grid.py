@@ -40,8 +40,8 @@ from typing import Any
 from offbench.cells import Cell
 from offbench.contract import REFERENCE_IDS
 from offbench.evaluation import EvalProtocol
-from offbench.options import Option, OptionError
 from offbench.fleets import FLEET_REFERENCE_IDS, algos_for, get_algo_entry, get_env_entry, is_fleet
+from offbench.options import Option, OptionError
 from offbench.registry import algo_registry
 from offbench.threads import cell_thread_count
 

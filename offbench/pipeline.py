@@ -31,10 +31,10 @@ from offbench.building import resolve_algo_config
 from offbench.cells import Cell, CellOutcome, CheckedCell, cell_from_run, cell_of, run_header
 from offbench.checking import LARGE, GridTooLargeError, cell_fingerprint, check_cells, dispatch_order
 from offbench.context import build_context, build_policy, episodes_table
-from offbench.fleet_eval import build_fleet_policy, fleet_context, fleet_episodes_table
 from offbench.contract import AlgoEntry
 from offbench.errors import one_line
 from offbench.executors import EXECUTORS, make_executor, quiet_torchrl
+from offbench.fleet_eval import build_fleet_policy, fleet_context, fleet_episodes_table
 from offbench.fleets import get_algo_entry, is_fleet
 from offbench.grid import quick_train
 from offbench.results import atomic_write_parquet, file_sha256, read_run

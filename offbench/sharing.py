@@ -28,8 +28,8 @@ import pandas as pd
 
 from offbench.atomic import atomic_write_json
 from offbench.cells import Cell, CheckedCell, cell_of, run_header
-from offbench.provenance import canonical_json
 from offbench.fleets import get_algo_entry
+from offbench.provenance import canonical_json
 from offbench.results import atomic_write_parquet, file_sha256, read_run
 from offbench.resume import verify_episodes
 from offbench.schema import EPISODES_FILE, RUN_FILE

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from typing import Any
 
+from offbench.contract import EnvEntry
 from offbench.envs.fleet.env import FleetEnv
 from offbench.envs.fleet.link import FleetLink
-from offbench.contract import EnvEntry
 from offbench.envs.lidar.scenario import LIDAR_SHARED_V0, make_lidar
 from offbench.options import Option
 
