@@ -68,11 +68,14 @@ class RunResult:
             resumed), references included.
         outcomes: every cell's outcome, in the grid's order.
         out: the results directory.
+        fleet_episodes: the rows of the finished cells of fleet scenarios (one row per
+            robot-episode; scored by :func:`offbench.fleet_scores.fleet_leaderboard`).
     """
 
     episodes: pd.DataFrame
     outcomes: list[CellOutcome]
     out: Path
+    fleet_episodes: pd.DataFrame = field(default_factory=pd.DataFrame)
 
     @property
     def failed(self) -> list[CellOutcome]:
@@ -353,16 +356,18 @@ def execute(
         plan.cells, plan.out, workers=plan.workers, resume=resume, on_done=on_done, progress=progress,
         executor=plan.executor, address=plan.address, on_start=on_start, share_seeds=_flag("share_seeds", share_seeds),
     )
-    frames = []
+    frames, fleet_frames = [], []
     for outcome in outcomes:
         path = outcome.run_dir / EPISODES_FILE
         if outcome.status in ("ok", "skipped") or (outcome.kept_previous and path.exists()):
             try:
-                frames.append(pd.read_parquet(path))
+                table = pd.read_parquet(path)
             except Exception as exc:
                 raise ResultsError(f"{path} cannot be read: {exc}") from exc
+            (fleet_frames if "fleet_episode" in table.columns else frames).append(table)
     episodes = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
-    return RunResult(episodes, outcomes, plan.out)
+    fleet = pd.concat(fleet_frames, ignore_index=True) if fleet_frames else pd.DataFrame()
+    return RunResult(episodes, outcomes, plan.out, fleet)
 
 
 def run(

@@ -141,8 +141,11 @@ def _print_summary(console, result, requested: set[str]) -> None:
     from offbench.results import read_run
     from offbench.scores import block_label, summary_table
 
+    if not result.fleet_episodes.empty:
+        _print_fleet_summary(console, result.fleet_episodes, requested)
     if result.episodes.empty:
-        console.print("no summary: no cell finished")
+        if result.fleet_episodes.empty:
+            console.print("no summary: no cell finished")
         return
     runs = {}
     for outcome in result.outcomes:
@@ -180,6 +183,30 @@ def _print_summary(console, result, requested: set[str]) -> None:
                 f"  {', '.join(flagged)} took masked actions (executed as docs/dynamics.md defines; "
                 "a reuse of an empty cache outputs no prediction)"
             )
+
+
+def _print_fleet_summary(console, fleet_episodes, requested: set[str]) -> None:
+    """The fleet blocks of a run's summary (score 0 = all-robot, 1 = the bound on the optimum)."""
+    from rich.table import Table
+
+    from offbench.fleet_scores import FleetScoreError, fleet_leaderboard
+    from offbench.report.fleet import fleet_table
+
+    try:
+        blocks = fleet_leaderboard(fleet_episodes)
+    except FleetScoreError as exc:
+        console.print(f"no fleet summary: {exc}", **_LINE)
+        return
+    for block in blocks:
+        table = fleet_table(block)
+        view = Table(title=f"{block.label}  (score: 0 = all-robot, 1 = the bound on the fleet's hindsight optimum)")
+        for name, align in zip(table.columns, table.align):
+            view.add_column(name, justify="left" if align == "l" else "right", no_wrap=True)
+        for row in table.rows:
+            name = row[0]
+            reference = name not in requested and (name in ("all-robot", "bound") or name.startswith("bound:"))
+            view.add_row(*([f"{name} (reference)"] if reference else [name]), *row[1:])
+        console.print(view)
 
 
 def _training_text(row) -> str:

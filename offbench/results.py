@@ -97,6 +97,9 @@ class Results:
             the directory holds the same policy on the same env and protocol under more than one
             configuration (``"ppo [epochs=2, frames=1500000]"``): pooled, they would be scored as
             one policy (see :func:`load_results`).
+        fleet_episodes: the rows of the sound finished runs of fleet scenarios (one row per
+            robot-episode, :data:`offbench.fleet_eval.FLEET_TABLE_COLUMNS`), kept apart from
+            ``episodes``: a fleet is scored against its own references (:mod:`offbench.fleet_scores`).
     """
 
     root: Path
@@ -106,6 +109,7 @@ class Results:
     failed: list[dict[str, Any]] = field(default_factory=list)
     ignored: list[tuple[Path, str]] = field(default_factory=list)
     variants: dict[str, str] = field(default_factory=dict)
+    fleet_episodes: pd.DataFrame = field(default_factory=pd.DataFrame)
 
     def left_out(self) -> list[str]:
         """One line per failed run and per ignored item: what a summary must say it left out."""
@@ -166,6 +170,7 @@ def load_results(results_dir: str | Path) -> Results:
     if not root.is_dir():
         raise ResultsError(f"results directory not found: {root}")
     frames: list[pd.DataFrame] = []
+    fleet_frames: list[pd.DataFrame] = []
     results = Results(root=root, episodes=pd.DataFrame())
     found = run_files(root)
     with_run = {path.parent for path in found}
@@ -208,17 +213,20 @@ def load_results(results_dir: str | Path) -> Results:
         if problem is not None:
             results.ignored.append((table_path, problem))
             continue
-        frames.append(table)
+        (fleet_frames if "fleet_episode" in table.columns else frames).append(table)
         results.runs[run_id] = run
         results.run_dirs[run_id] = run_dir
     results.ignored.sort(key=lambda item: str(item[0]))
-    if not frames:
+    if not frames and not fleet_frames:
         why = f"; first ignored: {results.ignored[0][0]}: {results.ignored[0][1]}" if results.ignored else ""
         raise ResultsError(
             f"no finished runs under {root} ({len(results.failed)} failed, {len(results.ignored)} ignored{why})"
         )
-    results.episodes = pd.concat(frames, ignore_index=True)
-    _label_variants(results)
+    if fleet_frames:
+        results.fleet_episodes = pd.concat(fleet_frames, ignore_index=True)
+    if frames:
+        results.episodes = pd.concat(frames, ignore_index=True)
+        _label_variants(results)
     return results
 
 

@@ -35,6 +35,8 @@ def check_out_dir(out: Path) -> None:
 def _check_columns(results: Results) -> None:
     """Every column the report needs is present in every run's table."""
     episodes = results.episodes
+    if episodes.empty and not results.fleet_episodes.empty:
+        return  # fleet runs only: their tables were checked when they were read
     missing = [c for c in REQUIRED_COLUMNS if c not in episodes]
     if missing:
         raise ReportError(

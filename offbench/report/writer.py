@@ -7,9 +7,11 @@ from pathlib import Path
 
 from offbench import stats
 from offbench.atomic import atomic_write_bytes, atomic_write_text
-from offbench.report.analysis import analyse
+from offbench.fleet_scores import FleetScoreError, fleet_leaderboard
+from offbench.report.analysis import ReportError, analyse
 from offbench.report.document import document
 from offbench.report.figures import Plots, block_figures, plotting
+from offbench.report.fleet import fleet_section
 from offbench.report.holdings import HOLDINGS_FILE, holdings
 from offbench.report.loading import check_out_dir, load
 from offbench.report.render import to_html, to_markdown
@@ -57,13 +59,20 @@ def write_report(
         parts += ["--seed", str(seed)] if seed != 0 else []
         command = shlex.join(parts)
     plotting()  # a missing extra fails here, before any work
-    analysis = analyse(load(root), seed=seed, reps=reps)
+    results = load(root)
+    try:
+        fleets = fleet_leaderboard(results.fleet_episodes, seed=seed, reps=reps) if not results.fleet_episodes.empty else []
+    except FleetScoreError as exc:
+        raise ReportError(str(exc)) from None
+    if results.episodes.empty:
+        return _write_fleet_only(out, fleets, command)
+    analysis = analyse(results, seed=seed, reps=reps)
     plots = Plots(sorted(set(analysis.results.episodes["algo"])), seed=seed, reps=reps)
     for block in analysis.blocks:
         block.figures = block_figures(block, plots)
     for sweep in analysis.sweeps:
         sweep.figures = [plots.capacity_sweep(sweep)]
-    blocks = document(analysis, command=command)
+    blocks = document(analysis, command=command) + fleet_section(fleets)
     figures = [fig for block in analysis.blocks for fig in block.figures]
     figures += [fig for sweep in analysis.sweeps for fig in sweep.figures]
     for fig in figures:
@@ -71,4 +80,17 @@ def write_report(
     atomic_write_text(out / "leaderboard.md", to_markdown(blocks))
     atomic_write_text(out / "index.html", to_html(blocks))
     atomic_write_text(out / HOLDINGS_FILE, holdings(analysis, command=command, figures=[fig.name for fig in figures]))
+    return out
+
+
+def _write_fleet_only(out: Path, fleets: list, command: str) -> Path:
+    """The report of a results directory that holds fleet runs only."""
+    blocks = [("h1", "offbench leaderboard"), *fleet_section(fleets),
+              ("h2", "Provenance"), ("p", f"Made with `{command}`.")]
+    atomic_write_text(out / "leaderboard.md", to_markdown(blocks))
+    atomic_write_text(out / "index.html", to_html(blocks))
+    lines = [f"# {out.name}", "", f"Made with `{command}`: {len(fleets)} fleet block(s).", ""]
+    for block in fleets:
+        lines.append(f"- {block.label}: {len(block.table) - 1} policies, mean bound {block.mean_bound:.1f} per fleet episode")
+    atomic_write_text(out / HOLDINGS_FILE, "\n".join(lines) + "\n")
     return out
