@@ -20,6 +20,7 @@ env, not a result: :func:`fleet_leaderboard` refuses it.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
 import numpy as np
 import pandas as pd
 
