@@ -34,6 +34,7 @@ from offbench.contract import AlgoEntry, BuildContext
 from offbench.evaluation import EvalProtocol
 from offbench.fleet_eval import evaluate_fleet_policy
 from offbench.options import Option
+from offbench.schema import TRAIN_FILE, WEIGHTS_FILE
 
 __all__ = [
     "fleet_sweep", "HindsightFleetPlan", "FleetLearner",
@@ -98,29 +99,17 @@ class HindsightFleetPlan(nn.Module):
     schedule) computes the bound of every fleet episode and each robot's relaxed optimal plan;
     playing it replays those plans through the real fleet env (an action the real link refuses
     becomes a robot query).
-
-    Args:
-        plan_chunk: fleet episodes whose plans are made at once (their memory grows with it).
     """
 
-    def __init__(self, plan_chunk: int = 10) -> None:
+    def __init__(self) -> None:
         super().__init__()
-        self.plan_chunk = int(plan_chunk)
         self.plans: torch.Tensor | None = None
 
     def prepare(self, env: Any, rows: torch.Tensor, budgets: torch.Tensor, link_keys: torch.Tensor) -> dict[str, Any]:
-        from offbench.baselines.fleet_bound import fleet_bound, relaxed_plans, robot_episodes
+        from offbench.baselines.fleet_bound import fleet_bound
 
-        bound = fleet_bound(env, rows, budgets, link_keys)
-        F, N = rows.shape
-        plans = []
-        for i in range(0, F, self.plan_chunk):
-            part = slice(i, i + self.plan_chunk)
-            r, b, k = rows[part], budgets[part], link_keys[part]
-            actions = relaxed_plans(robot_episodes(env, r, k), env.bank.num_classes, env.reward_model,
-                                    b[:, None].expand(r.shape).reshape(-1), 0.0)
-            plans.append(actions.reshape(r.shape[0], N, env.horizon))
-        self.plans = torch.cat(plans)
+        bound = fleet_bound(env, rows, budgets, link_keys, plans=True)
+        self.plans = bound.plans
         return {"fleet_bound": bound.bound.numpy(), "price": bound.price.numpy()}
 
     def forward(self, tensordict):
@@ -171,7 +160,7 @@ def _fleet_ppo_entry(centralized: bool) -> AlgoEntry:
         policy.actor = actor
         run_dir = Path(run_dir)
         horizon = env.horizon
-        with open(run_dir / "train.csv", "w", newline="") as handle:
+        with open(run_dir / TRAIN_FILE, "w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=["frames", "mean_return", "wall_time", "robot_steps",
                                                         "loss_objective", "loss_critic", "loss_entropy"])
             writer.writeheader()
@@ -179,13 +168,13 @@ def _fleet_ppo_entry(centralized: bool) -> AlgoEntry:
                 writer.writerow({"frames": row["frames"], "mean_return": row["mean_reward"] * horizon,
                                  "wall_time": row["seconds"], "robot_steps": row["robot_steps"],
                                  **{k: row.get(k) for k in ("loss_objective", "loss_critic", "loss_entropy")}})
-        torch.save(actor.state_dict(), run_dir / "policy.pt")
+        torch.save(actor.state_dict(), run_dir / WEIGHTS_FILE)
         last = history[-1] if history else {}
         return {"frames": int(last.get("frames", 0)), "seconds": float(last.get("seconds", 0.0)),
                 "config": asdict(policy.config)}
 
     def load(policy: FleetLearner, run_dir: Path) -> dict[str, Any]:
-        policy.actor.load_state_dict(torch.load(Path(run_dir) / "policy.pt", weights_only=True))
+        policy.actor.load_state_dict(torch.load(Path(run_dir) / WEIGHTS_FILE, weights_only=True))
         return {}
 
     defaults = {k: v for k, v in asdict(FleetPPOConfig()).items() if k not in ("centralized", "seed")}
