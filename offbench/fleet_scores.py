@@ -53,12 +53,18 @@ class FleetBlock:
             sorted by score. The bound itself is the row ``bound`` (score 1) and its feasible plan
             the row :data:`FEASIBLE_LABEL`.
         mean_bound: the mean bound over the block's fleet episodes.
+        notes: what the reader must know about the block (nothing scored, ...).
+        env_id, env_config, protocol: the block's key (``env_config`` canonical JSON, "" for the
+            scenario's defaults).
     """
 
     label: str
     table: pd.DataFrame
     mean_bound: float
     notes: list[str] = field(default_factory=list)
+    env_id: str = ""
+    env_config: str = ""
+    protocol: str = ""
 
 
 def _run_rows(frame: pd.DataFrame) -> pd.DataFrame:
@@ -135,5 +141,6 @@ def fleet_leaderboard(fleet_episodes: pd.DataFrame, *, seed: int = 0, reps: int 
                      "lost_share": np.nan, "mean_delay": np.nan, "cloud_queries": np.nan})
         table = pd.DataFrame(rows).sort_values(["mean_fleet_return", "algo"], ascending=[False, True], kind="stable")
         notes = [] if gain > 0 else [f"{label}: the bound is no higher than all-robot on average, so nothing is scored"]
-        blocks.append(FleetBlock(label=label, table=table.reset_index(drop=True), mean_bound=top, notes=notes))
+        blocks.append(FleetBlock(label=label, table=table.reset_index(drop=True), mean_bound=top, notes=notes,
+                                 env_id=str(key[0]), env_config=str(key[1]), protocol=str(key[2])))
     return blocks

@@ -204,3 +204,27 @@ def test_the_price_search_stops_early_and_finds_the_grids_minimum(monkeypatch) -
         env, rows, budgets, key, _ = _tiny(instance)
         every = min(float(fleet_bound(env, rows, budgets, key, prices=(p,)).bound[0]) for p in PRICE_GRID)
         assert float(fleet_bound(env, rows, budgets, key).bound[0]) == every, instance
+
+
+def test_the_bounds_plans_are_each_episodes_own_relaxed_plan() -> None:
+    """fleet_bound(plans=True) solves fleets that share traces and link key once for every budget,
+    in chunks, and settles most episodes at price 0 from the plans' bytes: the plans must be those
+    of each episode solved alone, and their bytes what replaying them takes."""
+    from offbench.baselines.fleet_bound import relaxed_plans, robot_episodes
+
+    env = make_lidar_fleet(3, num_envs=12, split="test", **TINY_LIDAR)
+    rows = torch.arange(12 * 3).reshape(12, 3) % env.bank.num_traces
+    rows[6:] = rows[:6]  # the same fleets again, with other budgets
+    budgets = torch.tensor([2, 4, 10, 20, 1, 0, 20, 10, 4, 2, 0, 1])
+    keys = torch.cat([torch.arange(6), torch.arange(6)]).to(torch.int64) * 31 + 1
+    out = fleet_bound(env, rows, budgets, keys, plans=True)
+    for f in range(12):
+        alone = relaxed_plans(robot_episodes(env, rows[f:f + 1], keys[f:f + 1]), env.bank.num_classes,
+                              env.reward_model, budgets[f].repeat(3))
+        assert torch.equal(out.plans[f], alone), f
+        assert int((alone == 3).sum(1).max()) <= int(budgets[f])
+    assert bool((out.taken >= 0).all()) and bool((out.taken[budgets == 0] == 0).all())
+    # Where the plans fit in the uplink's bytes, the bound is the price-0 (decoupled) value.
+    capacity = env.link.bytes_per_step(keys, env.horizon).sum(1)
+    fits = out.taken.sum(1) <= capacity
+    assert bool(fits.any()) and torch.equal(out.bound[fits], out.decoupled[fits])

@@ -123,6 +123,31 @@ def test_the_report_has_a_fleet_leaderboard_between_all_robot_and_the_bound(flee
     assert rows.loc[FEASIBLE_LABEL, "iqm"] <= 1.0
 
 
+
+def test_a_scenario_at_several_fleet_sizes_gets_a_scaling_figure(fleet_run, tmp_path) -> None:
+    """The same grid at 3 robots beside the 2-robot runs: two blocks, each scored against its own
+    references, and one scaling table and figure over the fleet sizes."""
+    import shutil
+
+    from offbench.report.fleet import scaling_groups
+
+    tmp, grid = fleet_run
+    shutil.copytree(tmp / "r", tmp_path / "r")
+    assert main(["run", grid, "--out", str(tmp_path / "r"), "--env-opt", "robots=3", "--seeds", "0",
+                 "--algo", "all-robot,bound,staggered", "--quiet", "--no-report"]) == 0
+    blocks = fleet_leaderboard(_tables(tmp_path), reps=100)
+    assert sorted(int(b.table["robots"].max()) for b in blocks) == [2, 3]
+    [group] = scaling_groups(blocks)
+    assert sorted(set(group.scores["robots"])) == [2, 3] and group.env_id == "Lidar-Fleet-v0"
+    staggered = group.scores[group.scores["algo"] == "staggered"]
+    assert len(staggered) == 2 and staggered["mean_robot_return"].notna().all()
+    out = tmp_path / "report"
+    assert main(["report", str(tmp_path / "r"), "--out", str(out)]) == 0
+    text = (out / "leaderboard.md").read_text()
+    assert "by fleet size" in text and "| policy | 2 robots | 3 robots |" in text
+    figure = out / f"{group.slug}.png"
+    assert figure.read_bytes()[:4] == b"\x89PNG" and figure.name in text
+
 def _fake(returns: dict[str, list[float]], bound: list[float]) -> pd.DataFrame:
     rows = []
     for algo, values in returns.items():

@@ -1,13 +1,20 @@
-"""The fleet section of a report: one leaderboard per fleet block (:mod:`offbench.fleet_scores`)."""
+"""The fleet section of a report: one leaderboard per fleet block (:mod:`offbench.fleet_scores`), and
+per fleet scenario run at several fleet sizes, the scores against the number of robots."""
 
 from __future__ import annotations
 
+import json
 import math
+import re
+from dataclasses import dataclass
+
+import pandas as pd
 
 from offbench.fleet_scores import FEASIBLE_LABEL, FleetBlock
+from offbench.report.analysis import Figure
 from offbench.report.render import Block, Table
 
-__all__ = ["fleet_section", "FLEET_INTRO"]
+__all__ = ["fleet_section", "fleet_table", "FLEET_INTRO", "ScalingGroup", "scaling_groups", "scaling_figure"]
 
 FLEET_INTRO = (
     "Fleet scenarios: every robot of a fleet decides, on one shared uplink. A fleet episode's return is the sum "
@@ -45,8 +52,105 @@ def fleet_table(block: FleetBlock) -> Table:
     return Table(columns, rows, ["l", "r", "r", "r", "r", "r", "r", "r", "r", "r", "r"])
 
 
-def fleet_section(blocks: list[FleetBlock]) -> list[Block]:
-    """The report's fleet blocks: the definitions, then one leaderboard per block."""
+@dataclass
+class ScalingGroup:
+    """The blocks of one fleet scenario that differ only in their number of robots.
+
+    ``scores`` has one row per (policy, robots): ``algo``, ``robots``, ``iqm``, ``iqm_low``,
+    ``iqm_high``, ``mean_robot_return`` (the mean fleet return per robot).
+    """
+
+    env_id: str
+    env_config: str
+    protocol: str
+    scores: pd.DataFrame
+
+    @property
+    def title(self) -> str:
+        rest = f" {self.env_config}" if self.env_config else ""
+        return f"{self.env_id}{rest}" + (f", protocol {self.protocol}" if self.protocol else "")
+
+    @property
+    def slug(self) -> str:
+        return "fleet-scaling-" + re.sub(r"[^A-Za-z0-9]+", "-", self.title).strip("-").lower()
+
+
+def _without_robots(env_config: str) -> str:
+    options = json.loads(env_config) if env_config else {}
+    options.pop("robots", None)
+    return json.dumps(options, sort_keys=True, separators=(",", ":")) if options else ""
+
+
+def scaling_groups(blocks: list[FleetBlock]) -> list[ScalingGroup]:
+    """Fleet blocks grouped by scenario, options but ``robots`` and protocol; the groups with two
+    fleet sizes or more (a block's size is its robots per fleet episode, whatever the default)."""
+    grouped: dict[tuple[str, str, str], list[FleetBlock]] = {}
+    for block in blocks:
+        grouped.setdefault((block.env_id, _without_robots(block.env_config), block.protocol), []).append(block)
+    out = []
+    for (env_id, config, protocol), members in sorted(grouped.items()):
+        rows = []
+        for block in members:
+            robots = int(block.table["robots"].max())
+            for r in block.table.itertuples(index=False):
+                rows.append({"algo": r.algo, "robots": robots, "iqm": r.iqm, "iqm_low": r.iqm_low,
+                             "iqm_high": r.iqm_high, "mean_robot_return": r.mean_fleet_return / robots})
+        scores = pd.DataFrame(rows)
+        if scores["robots"].nunique() >= 2:
+            out.append(ScalingGroup(env_id, config, protocol, scores.sort_values(["algo", "robots"]).reset_index(drop=True)))
+    return out
+
+
+def scaling_figure(group: ScalingGroup, plots) -> Figure:
+    """IQM score per policy against the number of robots (log scale), the bound at 1."""
+    scores = group.scores[group.scores["algo"] != "bound"]
+    algos = sorted(set(scores["algo"]), key=lambda a: (a != FEASIBLE_LABEL, a))
+    sizes = sorted(set(group.scores["robots"]))
+
+    def draw(ax) -> None:
+        for algo in algos:
+            mine = scores[scores["algo"] == algo].sort_values("robots")
+            low = (mine["iqm"] - mine["iqm_low"]).fillna(0.0)
+            high = (mine["iqm_high"] - mine["iqm"]).fillna(0.0)
+            style = {"linestyle": "--"} if algo == FEASIBLE_LABEL else {}
+            ax.errorbar(mine["robots"], mine["iqm"], yerr=[low, high], color=plots.palette.get(algo, (0.2, 0.2, 0.2)),
+                        marker="o", markersize=3, linewidth=1.2, capsize=2, label=algo, **style)
+        ax.axhline(1.0, color="black", linewidth=0.8, linestyle=":", label="bound (1)")
+        ax.axhline(0.0, color="black", linewidth=0.6)
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(sizes, [str(n) for n in sizes])
+        ax.set_title(f"{group.title}: score against fleet size (IQM over runs, 95% CI)")
+        ax.set_xlabel("robots on the uplink")
+        ax.set_ylabel("score (0 = all-robot, 1 = the bound)")
+        ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), title="policy")
+
+    caption = (f"{group.title}: IQM over runs of each fleet policy's score at every fleet size it ran at, each size "
+               "scored against its own all-robot runs and bound; the dashed line is the feasible plan made from the "
+               "bound (a lower bound on the hindsight optimum).")
+    return Figure(f"{group.slug}.png", caption, plots._render(draw, 7.5, 3.8))
+
+
+def scaling_table(group: ScalingGroup) -> Table:
+    """Mean return per robot-episode of each policy at each fleet size, with its score."""
+    sizes = sorted(set(group.scores["robots"]))
+    algos = (group.scores.groupby("algo")["mean_robot_return"].mean().sort_values(ascending=False).index.tolist())
+    rows = []
+    for algo in algos:
+        mine = group.scores[group.scores["algo"] == algo].set_index("robots")
+        cells = []
+        for n in sizes:
+            if n not in mine.index:
+                cells.append("—")
+                continue
+            row = mine.loc[n]
+            cells.append(f"{row['mean_robot_return']:.1f} ({_num(row['iqm'])})")
+        rows.append([algo, *cells])
+    return Table(["policy", *[f"{n} robots" for n in sizes]], rows, ["l", *["r"] * len(sizes)])
+
+
+def fleet_section(blocks: list[FleetBlock], scaling: list[tuple[ScalingGroup, Figure]] | None = None) -> list[Block]:
+    """The report's fleet blocks: the definitions, one leaderboard per block, then the scaling of
+    each scenario run at several fleet sizes (its figure and its table)."""
     if not blocks:
         return []
     out: list[Block] = [("h2", "Fleets"), ("p", FLEET_INTRO)]
@@ -54,4 +158,9 @@ def fleet_section(blocks: list[FleetBlock]) -> list[Block]:
         robots = int(block.table["robots"].max())
         out += [("h3", f"{block.label} ({robots} robots)"), ("table", fleet_table(block))]
         out += [("p", note) for note in block.notes]
+    for group, figure in scaling or []:
+        out += [("h3", f"{group.title}: by fleet size"),
+                ("p", "Mean return per robot-episode at each fleet size, the score in brackets (0 = all-robot, "
+                      "1 = the bound of that size)."),
+                ("table", scaling_table(group)), ("figure", figure)]
     return out

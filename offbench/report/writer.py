@@ -11,7 +11,7 @@ from offbench.fleet_scores import FleetScoreError, fleet_leaderboard
 from offbench.report.analysis import ReportError, analyse
 from offbench.report.document import document
 from offbench.report.figures import Plots, block_figures, plotting
-from offbench.report.fleet import fleet_section
+from offbench.report.fleet import fleet_section, scaling_figure, scaling_groups
 from offbench.report.holdings import HOLDINGS_FILE, holdings
 from offbench.report.loading import check_out_dir, load
 from offbench.report.render import to_html, to_markdown
@@ -65,16 +65,19 @@ def write_report(
     except FleetScoreError as exc:
         raise ReportError(str(exc)) from None
     if results.episodes.empty:
-        return _write_fleet_only(out, fleets, command)
+        return _write_fleet_only(out, fleets, command, seed=seed, reps=reps)
     analysis = analyse(results, seed=seed, reps=reps)
-    plots = Plots(sorted(set(analysis.results.episodes["algo"])), seed=seed, reps=reps)
+    algos = set(analysis.results.episodes["algo"]) | {a for block in fleets for a in block.table["algo"]}
+    plots = Plots(sorted(algos), seed=seed, reps=reps)
+    scaling = [(group, scaling_figure(group, plots)) for group in scaling_groups(fleets)]
     for block in analysis.blocks:
         block.figures = block_figures(block, plots)
     for sweep in analysis.sweeps:
         sweep.figures = [plots.capacity_sweep(sweep)]
-    blocks = document(analysis, command=command) + fleet_section(fleets)
+    blocks = document(analysis, command=command) + fleet_section(fleets, scaling)
     figures = [fig for block in analysis.blocks for fig in block.figures]
     figures += [fig for sweep in analysis.sweeps for fig in sweep.figures]
+    figures += [fig for _, fig in scaling]
     for fig in figures:
         atomic_write_bytes(out / fig.name, fig.png)
     atomic_write_text(out / "leaderboard.md", to_markdown(blocks))
@@ -83,14 +86,21 @@ def write_report(
     return out
 
 
-def _write_fleet_only(out: Path, fleets: list, command: str) -> Path:
+def _write_fleet_only(out: Path, fleets: list, command: str, *, seed: int, reps: int) -> Path:
     """The report of a results directory that holds fleet runs only."""
-    blocks = [("h1", "offbench leaderboard"), *fleet_section(fleets),
+    plots = Plots(sorted({a for block in fleets for a in block.table["algo"]}), seed=seed, reps=reps)
+    scaling = [(group, scaling_figure(group, plots)) for group in scaling_groups(fleets)]
+    blocks = [("h1", "offbench leaderboard"), *fleet_section(fleets, scaling),
               ("h2", "Provenance"), ("p", f"Made with `{command}`.")]
+    for _, fig in scaling:
+        atomic_write_bytes(out / fig.name, fig.png)
     atomic_write_text(out / "leaderboard.md", to_markdown(blocks))
     atomic_write_text(out / "index.html", to_html(blocks))
     lines = [f"# {out.name}", "", f"Made with `{command}`: {len(fleets)} fleet block(s).", ""]
     for block in fleets:
         lines.append(f"- {block.label}: {len(block.table) - 1} policies, mean bound {block.mean_bound:.1f} per fleet episode")
+    for group, fig in scaling:
+        sizes = ", ".join(str(n) for n in sorted(set(group.scores["robots"])))
+        lines.append(f"- {group.title} at {sizes} robots: `{fig.name}`")
     atomic_write_text(out / HOLDINGS_FILE, "\n".join(lines) + "\n")
     return out
