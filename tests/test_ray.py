@@ -41,6 +41,29 @@ def test_ray_gives_the_local_tables_and_resumes(tmp_path):
     assert again.returncode == 0 and again.stdout.count("skipped (finished before)") == 6, again.stdout
 
 
+
+#: A tiny LIDAR fleet (2 robots, 3 test traces of 20 steps) with the bound, a heuristic and MAPPO.
+FLEET_GRID = ["run", "--env", "Lidar-Fleet-v0", "--algo", "all-robot,bound,staggered,mappo", "--seeds", "0,1",
+              "--num-traces", "3", "--trials", "1", "--budget-fracs", "0.2,1.0", "--quiet", "--no-report",
+              "--env-opt", "robots=2", "--env-opt", "drive_steps=60", "--env-opt", "horizon=20",
+              "--env-opt", "eval_stride=20", "--env-opt", "drives={fit = 3, train = 1, val = 1, test = 1}",
+              "--algo-opt", "mappo.frames=64", "--algo-opt", "mappo.num_envs=2", "--algo-opt", "mappo.rollout=8"]
+
+
+def _fleet_table(out):
+    frame = pd.concat(pd.read_parquet(p) for p in sorted(out.glob("*/episodes.parquet")))
+    return frame.sort_values(["algo", "seed", "trial", "fleet_episode", "robot"]).reset_index(drop=True)
+
+
+def test_a_fleet_grid_under_ray_gives_the_local_tables(tmp_path):
+    local = _offbench(*FLEET_GRID, "--out", str(tmp_path / "local"))
+    assert local.returncode == 0, local.stderr
+    ray = _offbench(*FLEET_GRID, "--out", str(tmp_path / "ray"), "--executor", "ray", "--workers", "2")
+    assert ray.returncode == 0, ray.stderr
+    table = _fleet_table(tmp_path / "ray")
+    assert set(table["algo"]) == {"all-robot", "bound", "staggered", "mappo"} and table["fleet_bound"].notna().any()
+    pd.testing.assert_frame_equal(_fleet_table(tmp_path / "local"), table)
+
 def test_a_dying_worker_fails_only_its_cell(tmp_path):
     site = write_plugin(
         tmp_path / "site", "killer", "0.1",
