@@ -56,6 +56,8 @@ class FleetBlock:
         notes: what the reader must know about the block (nothing scored, ...).
         env_id, env_config, protocol: the block's key (``env_config`` canonical JSON, "" for the
             scenario's defaults).
+        robot_delays: per policy (index, the table's order) and robot (columns ``0..N-1``), the
+            mean delay in steps of the robot's answers, averaged over runs (NaN: no answer).
     """
 
     label: str
@@ -65,6 +67,7 @@ class FleetBlock:
     env_id: str = ""
     env_config: str = ""
     protocol: str = ""
+    robot_delays: pd.DataFrame | None = None
 
 
 def _run_rows(frame: pd.DataFrame) -> pd.DataFrame:
@@ -77,7 +80,8 @@ def _run_rows(frame: pd.DataFrame) -> pd.DataFrame:
         rows.append({"run_id": run_id, "algo": table["algo"].iloc[0], "seed": int(table["seed"].iloc[0]),
                      "fleet_return": figures["fleet_return"], "goodput": figures["goodput"],
                      "fairness": figures["fairness"], "lost_share": figures["lost_share"],
-                     "mean_delay": figures["mean_delay"], "cloud_queries": float(table["cloud_queries"].mean()),
+                     "mean_delay": figures["mean_delay"], "robot_delay": figures["robot_delay"],
+                     "cloud_queries": float(table["cloud_queries"].mean()),
                      "robots": int(table["robot"].nunique()), "fleet_episodes": int(table["fleet_episode"].nunique())})
     return pd.DataFrame(rows)
 
@@ -140,7 +144,12 @@ def fleet_leaderboard(fleet_episodes: pd.DataFrame, *, seed: int = 0, reps: int 
                      "iqm_high": np.nan, "mean_fleet_return": top, "goodput": np.nan, "fairness": np.nan,
                      "lost_share": np.nan, "mean_delay": np.nan, "cloud_queries": np.nan})
         table = pd.DataFrame(rows).sort_values(["mean_fleet_return", "algo"], ascending=[False, True], kind="stable")
+        delays = {algo: pd.DataFrame(group["robot_delay"].tolist(), dtype=np.float64).mean(axis=0)
+                  for algo, group in per_run.groupby("algo", sort=False)}
+        robot_delays = pd.DataFrame({algo: d for algo, d in delays.items() if d.notna().any()}).T
+        robot_delays = robot_delays.reindex([a for a in table["algo"] if a in robot_delays.index])
         notes = [] if gain > 0 else [f"{label}: the bound is no higher than all-robot on average, so nothing is scored"]
         blocks.append(FleetBlock(label=label, table=table.reset_index(drop=True), mean_bound=top, notes=notes,
-                                 env_id=str(key[0]), env_config=str(key[1]), protocol=str(key[2])))
+                                 env_id=str(key[0]), env_config=str(key[1]), protocol=str(key[2]),
+                                 robot_delays=robot_delays))
     return blocks

@@ -274,6 +274,8 @@ RUN_AFTER_THE_README = [
     "offbench run benchmarks/grids/default.toml && offbench report results/default --out reports/default",
     "offbench run benchmarks/grids/full.toml && offbench report results/full --out reports/full",
     "offbench report results/default --out my-report",
+    "offbench run benchmarks/grids/fleet.toml && offbench report results/fleet --out reports/fleet",
+    "offbench report results/fleet --out reports/fleet",
 ]
 NOT_RUN = {
     "offbench report /shared/offbench/default --out /shared/offbench/default/report":
@@ -282,8 +284,8 @@ NOT_RUN = {
 README_RUN = "pip install -e . -c reports/constraints.txt && offbench run"
 #: Flags that make any documented run tiny (a grid file's values are overridden by flags).
 TINY_RUN = [*TINY, "--frames", "2000", "--seeds", "0", "--workers", "1"]
-#: The full grid's learners would train again; one policy shows the same paths.
-SMALLER = {"benchmarks/grids/full.toml": ["--algo", "all-cloud"]}
+#: The full grid's learners would train again, and the fleet grid's; one policy shows the same paths.
+SMALLER = {"benchmarks/grids/full.toml": ["--algo", "all-cloud"], "benchmarks/grids/fleet.toml": ["--algo", "staggered"]}
 
 
 def _code_lines(path: Path) -> list[str]:
@@ -348,7 +350,7 @@ def test_documented_commands_work_after_the_readme_commands(tmp_path, capsys, mo
                 # The grid file is the plain run's grid, in the same place: nothing to run again.
                 skipped = _cell_lines(out.splitlines())
                 assert len(skipped) == len(cells) and all(m[4] == "skipped (finished before)" for m in skipped)
-    for report in ("reports/default", "reports/full", "my-report"):
+    for report in ("reports/default", "reports/full", "my-report", "reports/fleet"):
         assert all((tmp_path / report / name).is_file() for name in REPORT_FILES), report
     assert "- made by: `offbench report results/default --out reports/default`" in (
         tmp_path / "reports" / "default" / "README.md").read_text()

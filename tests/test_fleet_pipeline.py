@@ -114,6 +114,10 @@ def test_the_report_has_a_fleet_leaderboard_between_all_robot_and_the_bound(flee
     text = (out / "leaderboard.md").read_text()
     assert "## Fleets" in text and FEASIBLE_LABEL in text and "staggered" in text
     [block] = fleet_leaderboard(_tables(tmp), reps=200)
+    # Each robot's answer delays, for the policies whose robots received answers.
+    assert "| policy | robot 0 | robot 1 |" in text
+    assert list(block.robot_delays.columns) == [0, 1] and "stream" in block.robot_delays.index
+    assert "all-robot" not in block.robot_delays.index and (block.robot_delays.dropna(how="all") >= 0).all().all()
     rows = block.table.set_index("algo")
     assert rows.loc["all-robot", "iqm"] == pytest.approx(0.0) and rows.loc["bound", "iqm"] == 1.0
     # The order of the scores is the order of mean fleet returns.

@@ -14,7 +14,7 @@ from offbench.fleet_scores import FEASIBLE_LABEL, FleetBlock
 from offbench.report.analysis import Figure
 from offbench.report.render import Block, Table
 
-__all__ = ["fleet_section", "fleet_table", "FLEET_INTRO", "ScalingGroup", "scaling_groups", "scaling_figure"]
+__all__ = ["fleet_section", "fleet_table", "delay_table", "FLEET_INTRO", "ScalingGroup", "scaling_groups", "scaling_figure"]
 
 FLEET_INTRO = (
     "Fleet scenarios: every robot of a fleet decides, on one shared uplink. A fleet episode's return is the sum "
@@ -148,6 +148,14 @@ def scaling_table(group: ScalingGroup) -> Table:
     return Table(["policy", *[f"{n} robots" for n in sizes]], rows, ["l", *["r"] * len(sizes)])
 
 
+def delay_table(block: FleetBlock) -> Table:
+    """Each robot's mean answer delay per policy."""
+    delays = block.robot_delays
+    robots = list(delays.columns)
+    rows = [[algo, *[_num(float(v), 2) for v in delays.loc[algo]]] for algo in delays.index]
+    return Table(["policy", *[f"robot {r}" for r in robots]], rows, ["l", *["r"] * len(robots)])
+
+
 def fleet_section(blocks: list[FleetBlock], scaling: list[tuple[ScalingGroup, Figure]] | None = None) -> list[Block]:
     """The report's fleet blocks: the definitions, one leaderboard per block, then the scaling of
     each scenario run at several fleet sizes (its figure and its table)."""
@@ -158,6 +166,9 @@ def fleet_section(blocks: list[FleetBlock], scaling: list[tuple[ScalingGroup, Fi
         robots = int(block.table["robots"].max())
         out += [("h3", f"{block.label} ({robots} robots)"), ("table", fleet_table(block))]
         out += [("p", note) for note in block.notes]
+        if block.robot_delays is not None and len(block.robot_delays):
+            out += [("p", "Mean delay (steps from request to answer) of each robot's answers, averaged over runs; "
+                          "policies whose robots received answers:"), ("table", delay_table(block))]
     for group, figure in scaling or []:
         out += [("h3", f"{group.title}: by fleet size"),
                 ("p", "Mean return per robot-episode at each fleet size, the score in brackets (0 = all-robot, "
