@@ -25,9 +25,9 @@ def _plain(value: Any) -> Any:
 
 def _best_config(result: StudyResult) -> tuple[Any, dict[str, Any]]:
     from offbench.building import resolve_algo_config
-    from offbench.registry import algo_registry
+    from offbench.fleets import algos_for
 
-    entry = algo_registry.get(result.spec.algo)
+    entry = algos_for(result.spec.env_id).get(result.spec.algo)
     options = {**result.spec.fixed, **(result.best or {}).get("settings", {})}
     return entry, resolve_algo_config(entry, options, result.spec.env_id)
 
@@ -85,7 +85,13 @@ def override_text(result: StudyResult, command: str) -> str:
                      + (": the study keeps them." if same else "."))
     if spec.env_options:
         lines.append(f"# Env options {canonical_json(spec.env_options)}: the configs key overrides by env id only.")
-    if spec.budget is not None:
+    from offbench.fleets import is_fleet
+
+    if is_fleet(spec.env_id):
+        lines.append(f"# Adopt: {spec.algo} is a fleet learner without a config file: give these as "
+                     f"[algo_options.{spec.algo}] of a grid file (or --algo-opt), or as its AlgoEntry's env_defaults "
+                     f'for "{spec.env_id}", and the line below into docs/algorithms.md:')
+    elif spec.budget is not None:
         lines.append(f'# Adopt: put the table below into algorithms/configs/{spec.algo}.toml (replacing any '
                      f'[env."{spec.env_id}"] there), and the line below into docs/algorithms.md:')
     else:
@@ -95,7 +101,7 @@ def override_text(result: StudyResult, command: str) -> str:
     values = override_values(result)
     if not values:
         lines.append(f'# (Empty: the best settings are the defaults; no [env."{spec.env_id}"] table is needed.)')
-    replaced = _replaced_by_preset(result) if spec.budget is not None else []
+    replaced = _replaced_by_preset(result) if spec.budget is not None and not is_fleet(spec.env_id) else []
     if replaced:
         lines.append(f"# Warning: the preset replaces {', '.join(replaced)} of an env's table; give them with "
                      "--algo-opt (or a grid file) instead.")
@@ -182,6 +188,8 @@ def _cmd_tune(args: Any) -> int:
     space = ", ".join(f"{k} {d.describe()}" for k, d in spec.space.dimensions.items())
     print(f"offbench tune: {spec.algo} on {spec.env_id} (val {spec.val.label}), {budget}, seed {spec.seed}; "
           f"searching {space}; study {Path(args.study_dir) / spec.name}.db", flush=True)
+    if spec.prune is None and spec.budget is not None and args.reports > 0:
+        print("offbench tune: this learner's training reports no intermediate returns, so no trial is pruned", flush=True)
     started = time.perf_counter()
     try:
         result = run_study(spec, trials=args.trials, study_dir=args.study_dir, timeout=args.timeout, command=command,

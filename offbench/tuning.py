@@ -115,9 +115,19 @@ def tuning_env(spec: StudySpec, split: str, num_envs: int = 1, seed: int | None 
     if split not in TUNING_SPLITS:
         raise RuntimeError(f"offbench tune asked for the {split!r} split; tuning reads only {', '.join(TUNING_SPLITS)}")
     from offbench.building import make_env
+    from offbench.fleets import is_fleet, make_fleet_env
 
-    return make_env(spec.env_id, num_envs=num_envs, seed=spec.seed if seed is None else seed, split=split,
-                    **{**spec.env_options, **extra})
+    make = make_fleet_env if is_fleet(spec.env_id) else make_env
+    return make(spec.env_id, num_envs=num_envs, seed=spec.seed if seed is None else seed, split=split,
+                **{**spec.env_options, **extra})
+
+
+def _entry(algo: str, env_id: str) -> Any:
+    """The policy's entry for the scenario's kind (a fleet policy on a fleet scenario; a policy of
+    the other kind is a one-line error that says so)."""
+    from offbench.fleets import get_algo_entry
+
+    return get_algo_entry(env_id, algo)
 
 
 # ----------------------------------------------------------------------------- planning
@@ -162,14 +172,24 @@ def plan_study(
     from offbench.algorithms.spaces import Dimension, SearchSpace, search_space_of
     from offbench.building import check_env_options, resolve_algo_config
     from offbench.evaluation import EvalProtocol
+    from offbench.fleets import check_fleet_env_options, fleet_algo_registry, is_fleet
     from offbench.grid import quick_train
-    from offbench.registry import algo_registry, env_registry
+    from offbench.registry import env_registry
 
-    entry = algo_registry.get(algo)
-    env_registry.get(env_id)
+    fleet = is_fleet(env_id)
+    if fleet:
+        entry = _entry(algo, env_id)
+        if not entry.learns and not entry.privileged:
+            learners = ", ".join(e.id for e in fleet_algo_registry.entries() if e.learns)
+            raise TuneError(f"{algo} on {env_id}: a fleet heuristic sweeps its setting on the val fleets when it "
+                            f"builds; offbench tune searches the fleet learners' settings ({learners})")
+        import offbench.algorithms.fleet_spaces  # noqa: F401  (declares the fleet learners' spaces)
+    else:
+        entry = _entry(algo, env_id)  # a fleet policy's id on a single-robot scenario says so
+        env_registry.get(env_id)
     if entry.privileged:
         raise TuneError(f"{algo} reads the privileged key (the hindsight oracle): it has nothing to tune")
-    env_options = check_env_options(env_id, env_options or {})
+    env_options = check_fleet_env_options(env_id, env_options or {}) if fleet else check_env_options(env_id, env_options or {})
     fixed = dict(algo_options or {})
     if "frames" in fixed:
         raise TuneError("give the training budget with --frames or --quick, not as a setting")
@@ -216,7 +236,8 @@ def plan_study(
         val = EvalProtocol.from_config({}, num_traces=num_traces, trials=val_trials,
                                        **({"budget_fracs": budget_fracs} if budget_fracs else {}))
         prune = None
-        if entry.learns and reports > 0:
+        # A fleet learner's training loop reports no intermediate returns: its trials are not pruned.
+        if entry.learns and reports > 0 and not fleet:
             prune = replace(val, num_traces=prune_traces or min(20, num_traces), trials=1)
     except ValueError as exc:
         raise TuneError(str(exc)) from None
@@ -255,11 +276,12 @@ class _Objective:
     """One trial: sample, check, build, train (with pruner reports), play the val protocol."""
 
     def __init__(self, spec: StudySpec, optuna: Any) -> None:
-        from offbench.registry import algo_registry
+        from offbench.fleets import is_fleet
 
         self.spec = spec
         self.optuna = optuna
-        self.entry = algo_registry.get(spec.algo)
+        self.entry = _entry(spec.algo, spec.env_id)
+        self.fleet = is_fleet(spec.env_id)
 
     def __call__(self, trial: Any) -> float:
         from offbench.algorithms.config import config_class
@@ -284,7 +306,20 @@ class _Objective:
             raise self.optuna.TrialPruned(str(exc)) from None
         cell = Cell(spec.env_id, spec.algo, spec.seed, spec.env_options, options, spec.val)
         ctx = self._context(config, spec.val)
-        policy = build_policy(cell, entry, ctx)
+        if self.fleet:
+            from offbench.fleet_eval import build_fleet_policy, fleet_episodes_table
+
+            build, table = build_fleet_policy, fleet_episodes_table
+        else:
+            build, table = build_policy, episodes_table
+        try:
+            policy = build(cell, entry, ctx)
+        except ValueError as exc:
+            if not self.fleet:
+                raise
+            # A fleet learner checks its settings when it builds (its config has no parser).
+            trial.set_user_attr("infeasible", str(exc))
+            raise self.optuna.TrialPruned(str(exc)) from None
         if entry.learns:
             from offbench.algorithms.loop import after_each_batch
 
@@ -292,7 +327,8 @@ class _Objective:
             with tempfile.TemporaryDirectory(prefix="offbench-tune-") as tmp, after_each_batch(reporter):
                 summary = entry.train(ctx, policy, Path(tmp))
             trial.set_user_attr("train", {k: summary.get(k) for k in ("frames", "seconds", "time_limit_hit")})
-        return float(episodes_table(cell, entry, ctx, policy)["return"].mean())
+        # The mean return per (robot-)episode: for a fleet, the mean fleet return over its robots.
+        return float(table(cell, entry, ctx, policy)["return"].mean())
 
     def _context(self, config: dict[str, Any], protocol: Any) -> Any:
         """A cell's build context with a val env where a run has its test env."""
@@ -374,7 +410,6 @@ def run_study(spec: StudySpec, *, trials: int, study_dir: str | Path, timeout: f
         TuneError: if the study's file holds a study of other settings.
     """
     from offbench.executors import quiet_torchrl
-    from offbench.registry import algo_registry
     from offbench.threads import torch_threads
 
     optuna = import_optuna()
@@ -387,7 +422,9 @@ def run_study(spec: StudySpec, *, trials: int, study_dir: str | Path, timeout: f
     exists = spec.name in optuna.study.get_all_study_names(storage)
     study = optuna.load_study(study_name=spec.name, storage=storage) if exists else None
     settings = canonical_json(spec.settings())
-    code = algo_registry.source(spec.algo).code_digest()
+    from offbench.fleets import algos_for
+
+    code = algos_for(spec.env_id).source(spec.algo).code_digest()
     resumed = 0
     if study is not None:
         if study.user_attrs.get("settings") != settings:

@@ -129,6 +129,11 @@ def test_dimensions_from_values_and_their_samples():
         (["all-robot", "--env", "Faces-v0"], "all-robot declares no search space"),
         (["oracle", "--env", "Faces-v0"], "nothing to tune"),
         (["threshold", "--env", "Faces-v0", "--val-traces", "500"], "--val-traces 500: Faces-v0 has 100 val traces"),
+        (["periodic", "--env", "Lidar-Fleet-v0"], "a fleet heuristic sweeps its setting on the val fleets"),
+        (["bound", "--env", "Lidar-Fleet-v0"], "nothing to tune"),
+        (["ppo", "--env", "Lidar-Fleet-v0"], "single-robot"),
+        (["mappo", "--env", "Faces-v0"], "fleet"),
+        (["mappo", "--env", "Lidar-Fleet-v0", "--env-opt", "robots=1"], "robots"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_before_any_work(args, fragment, tmp_path, capsys):
@@ -300,3 +305,43 @@ def test_the_override_holds_what_differs_from_the_defaults(tmp_path):
     paper = result("a2c-lstm", {"entropy_coeff": 0.03}, algo_options={"preset": "paper"},
                    space={"entropy_coeff": {"low": 0.001, "high": 0.1, "log": True}})
     assert "# Warning: the preset replaces entropy_coeff" in override_text(paper, "offbench tune a2c-lstm")
+
+
+# ----------------------------------------------------------------------------- fleet learners
+#: A tiny LIDAR fleet: 2 robots, 20-step traces, 6 val fleets.
+FLEET = ["--env", "Lidar-Fleet-v0", "--env-opt", "robots=2", "--env-opt", "drive_steps=60", "--env-opt", "horizon=20",
+         "--env-opt", "eval_stride=20", "--env-opt", "drives={fit = 3, train = 1, val = 2, test = 1}",
+         "--val-trials", "1", "--budget-fracs", "0.2,1"]
+
+
+def test_a_fleet_learner_study_trains_on_train_scores_val_fleets_and_writes_an_override(tmp_path, capsys, monkeypatch):
+    from offbench.fleets import fleet_env_registry
+
+    seen: list[str] = []
+    real_get = fleet_env_registry.get
+
+    def get(env_id):
+        entry = real_get(env_id)
+
+        def make(**kwargs):
+            seen.append(kwargs["split"])
+            return entry.make(**kwargs)
+
+        return dataclasses.replace(entry, make=make)
+
+    monkeypatch.setattr(fleet_env_registry, "get", get)
+    study_dir = tmp_path / "studies"
+    code, out, err = _tune(["ippo", *FLEET, "--frames", "64", "--algo-opt", "num_envs=2", "--algo-opt", "rollout=8",
+                            "--trials", "2", "--study-dir", str(study_dir)], capsys)
+    assert code == 0, err
+    assert "no trial is pruned" in out
+    _, study = _study(study_dir)
+    assert [t.state for t in study.trials] == [optuna.trial.TrialState.COMPLETE] * 2
+    assert study.trials[0].user_attrs["current"] is True  # the defaults first
+    assert set(study.trials[1].user_attrs["settings"]) == {"lr", "entropy_coeff", "gamma", "reward_scale"}
+    assert all(t.user_attrs["train"]["frames"] >= 64 for t in study.trials)
+    assert set(seen) == {"train", "val"}  # never test
+    text = toml_text(study_dir)
+    assert "ippo is a fleet learner without a config file" in text and '[env."Lidar-Fleet-v0"]' in text
+    values = tomllib.loads(text)["env"]["Lidar-Fleet-v0"]
+    assert values["num_envs"] == 2 and values["rollout"] == 8 and "frames" not in values
