@@ -67,8 +67,9 @@ class ScalingGroup:
 
     @property
     def title(self) -> str:
-        rest = f" {self.env_config}" if self.env_config else ""
-        return f"{self.env_id}{rest}" + (f", protocol {self.protocol}" if self.protocol else "")
+        from offbench.scores import block_label
+
+        return block_label(self.env_id, self.env_config, self.protocol)
 
     @property
     def slug(self) -> str:
@@ -162,7 +163,10 @@ def fleet_section(blocks: list[FleetBlock], scaling: list[tuple[ScalingGroup, Fi
     if not blocks:
         return []
     out: list[Block] = [("h2", "Fleets"), ("p", FLEET_INTRO)]
-    for block in blocks:
+    # A scenario's blocks together, in order of fleet size.
+    ordered = sorted(blocks, key=lambda b: (b.env_id, _without_robots(b.env_config), b.protocol,
+                                            int(b.table["robots"].max()), b.label))
+    for block in ordered:
         robots = int(block.table["robots"].max())
         out += [("h3", f"{block.label} ({robots} robots)"), ("table", fleet_table(block))]
         out += [("p", note) for note in block.notes]
