@@ -65,7 +65,7 @@ def write_report(
     except FleetScoreError as exc:
         raise ReportError(str(exc)) from None
     if results.episodes.empty:
-        return _write_fleet_only(out, fleets, command, seed=seed, reps=reps)
+        return _write_fleet_only(out, fleets, command, seed=seed, reps=reps, runs=results.runs)
     analysis = analyse(results, seed=seed, reps=reps)
     algos = set(analysis.results.episodes["algo"]) | {a for block in fleets for a in block.table["algo"]}
     plots = Plots(sorted(algos), seed=seed, reps=reps)
@@ -86,12 +86,22 @@ def write_report(
     return out
 
 
-def _write_fleet_only(out: Path, fleets: list, command: str, *, seed: int, reps: int) -> Path:
+def _provenance(runs: dict, command: str) -> list[str]:
+    """What made a fleet-only report's runs: the command, the commits and the library versions."""
+    items = [f"made by: `{command}`", f"{len(runs)} finished runs"]
+    for key in ("git_commit", "offbench", "torch", "torchrl", "tensordict", "numpy", "pandas", "python", "cpu"):
+        values = sorted({str(run.get("versions", {}).get(key)) for run in runs.values() if run.get("versions", {}).get(key)})
+        if values:
+            items.append(f"{key}: {', '.join(values)}")
+    return items
+
+
+def _write_fleet_only(out: Path, fleets: list, command: str, *, seed: int, reps: int, runs: dict) -> Path:
     """The report of a results directory that holds fleet runs only."""
     plots = Plots(sorted({a for block in fleets for a in block.table["algo"]}), seed=seed, reps=reps)
     scaling = [(group, scaling_figure(group, plots)) for group in scaling_groups(fleets)]
     blocks = [("h1", "offbench leaderboard"), *fleet_section(fleets, scaling),
-              ("h2", "Provenance"), ("p", f"Made with `{command}`.")]
+              ("h2", "Provenance"), ("list", _provenance(runs, command))]
     for _, fig in scaling:
         atomic_write_bytes(out / fig.name, fig.png)
     atomic_write_text(out / "leaderboard.md", to_markdown(blocks))
