@@ -208,3 +208,16 @@ def test_a_fleet_learner_trains_and_is_evaluated_through_the_pipeline(tmp_path) 
 
     new, stored = reevaluate(run_dir)
     pd.testing.assert_frame_equal(new.reset_index(drop=True), stored.reset_index(drop=True), check_like=True)
+
+
+def test_a_grid_files_options_for_a_policy_left_out_by_algo_do_not_apply(tmp_path, capsys) -> None:
+    """benchmarks/grids/fleet.toml gives mappo's studied settings; `--algo staggered` on it runs
+    staggered alone, while an option given on the command line for a policy not run is refused."""
+    grid = _grid(tmp_path, ["all-robot", "bound", "staggered", "mappo"], seeds=(0,))
+    with open(grid, "a") as handle:
+        handle.write("[algo_options.mappo]\nlr = 0.0005\n")
+    assert main(["run", grid, "--algo", "staggered", "--quiet", "--no-report"]) == 0
+    assert not any("mappo" in p.name for p in (tmp_path / "r").iterdir())
+    capsys.readouterr()
+    assert main(["run", grid, "--algo", "staggered", "--algo-opt", "mappo.lr=0.001", "--quiet", "--no-report"]) == 2
+    assert "algo_options given for mappo, which the grid does not run" in capsys.readouterr().err
