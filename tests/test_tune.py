@@ -48,20 +48,22 @@ def toml_text(study_dir: Path) -> str:
 
 @pytest.fixture
 def split_spy(monkeypatch):
-    """Every split any env is built on while the test runs (every env goes through the registry)."""
+    """Every split any env is built on while the test runs (every env goes through a registry:
+    the single-robot one or the fleet one)."""
+    from offbench.fleets import fleet_env_registry
+
     seen: list[str] = []
-    real_get = env_registry.get
+    for registry in (env_registry, fleet_env_registry):
+        def get(env_id, real_get=registry.get):
+            entry = real_get(env_id)
 
-    def get(env_id):
-        entry = real_get(env_id)
+            def make(**kwargs):
+                seen.append(kwargs["split"])
+                return entry.make(**kwargs)
 
-        def make(**kwargs):
-            seen.append(kwargs["split"])
-            return entry.make(**kwargs)
+            return dataclasses.replace(entry, make=make)
 
-        return dataclasses.replace(entry, make=make)
-
-    monkeypatch.setattr(env_registry, "get", get)
+        monkeypatch.setattr(registry, "get", get)
     return seen
 
 
@@ -314,22 +316,7 @@ FLEET = ["--env", "Lidar-Fleet-v0", "--env-opt", "robots=2", "--env-opt", "drive
          "--val-trials", "1", "--budget-fracs", "0.2,1"]
 
 
-def test_a_fleet_learner_study_trains_on_train_scores_val_fleets_and_writes_an_override(tmp_path, capsys, monkeypatch):
-    from offbench.fleets import fleet_env_registry
-
-    seen: list[str] = []
-    real_get = fleet_env_registry.get
-
-    def get(env_id):
-        entry = real_get(env_id)
-
-        def make(**kwargs):
-            seen.append(kwargs["split"])
-            return entry.make(**kwargs)
-
-        return dataclasses.replace(entry, make=make)
-
-    monkeypatch.setattr(fleet_env_registry, "get", get)
+def test_a_fleet_learner_study_trains_on_train_scores_val_fleets_and_writes_an_override(tmp_path, capsys, split_spy):
     study_dir = tmp_path / "studies"
     code, out, err = _tune(["ippo", *FLEET, "--frames", "64", "--algo-opt", "num_envs=2", "--algo-opt", "rollout=8",
                             "--trials", "2", "--study-dir", str(study_dir)], capsys)
@@ -340,7 +327,7 @@ def test_a_fleet_learner_study_trains_on_train_scores_val_fleets_and_writes_an_o
     assert study.trials[0].user_attrs["current"] is True  # the defaults first
     assert set(study.trials[1].user_attrs["settings"]) == {"lr", "entropy_coeff", "gamma", "reward_scale"}
     assert all(t.user_attrs["train"]["frames"] >= 64 for t in study.trials)
-    assert set(seen) == {"train", "val"}  # never test
+    assert set(split_spy) == {"train", "val"}  # never test
     text = toml_text(study_dir)
     assert "ippo is a fleet learner without a config file" in text and '[env."Lidar-Fleet-v0"]' in text
     values = tomllib.loads(text)["env"]["Lidar-Fleet-v0"]
