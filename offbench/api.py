@@ -181,10 +181,6 @@ def make_grid(
         base.envs = _id_list("envs", envs, "env ids")
     if algos is not None:
         base.algos = _id_list("algos", algos, "algorithm ids")
-        if "all" not in base.algos:
-            # The file's settings of policies this selection leaves out do not apply (an option given
-            # here, in algo_options, for a policy not run is still an error).
-            base.algo_options = {a: o for a, o in base.algo_options.items() if a in base.algos}
     if seeds is not None:
         base.seeds = [check_seed(s, "seeds") for s in _listed("seeds", seeds, "integer seeds")]
     if out is not None:

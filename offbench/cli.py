@@ -134,6 +134,19 @@ def _grid_arguments(args: argparse.Namespace) -> dict[str, Any]:
     return kwargs
 
 
+def _grid_file(path: str | None, algos: list[str] | None) -> Any:
+    """The grid file, as a :class:`~offbench.grid.Grid` when ``--algo`` narrows its policies: the
+    file's ``algo_options`` of the policies left out then do not apply (``--algo-opt`` for a policy
+    not run is still refused)."""
+    if path is None or algos is None or "all" in algos:
+        return path
+    from offbench.grid import load_grid
+
+    grid = load_grid(path)
+    grid.algo_options = {algo: options for algo, options in grid.algo_options.items() if algo in algos}
+    return grid
+
+
 def _print_summary(console, result, requested: set[str]) -> None:
     """The summary of a run: one table per block (env, env options, protocol), never pooled."""
     from rich.table import Table
@@ -266,7 +279,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     checking = console.status("checking the grid (ids, options, the traces of every split)") \
         if console.is_terminal and not args.quiet else contextlib.nullcontext()
     with checking:
-        plan = api.plan(args.grid, yes=args.yes, executor=args.executor, address=args.address, **kwargs)
+        plan = api.plan(_grid_file(args.grid, kwargs.get("algos")), yes=args.yes, executor=args.executor,
+                        address=args.address, **kwargs)
     requested = set(plan.requested)
     n_refs = sum(1 for c in plan.cells if c.cell.algo not in requested)
     grid = plan.grid
