@@ -128,9 +128,10 @@ class _Layout:
     Slot 0: nothing pending; 1: a request pending to the end of the episode; ``2 + tau mod (D + 1)``:
     a request sent at ``tau`` in flight (not yet arrived, or lost and its link not yet free);
     ``D + 3 + k``: a delivered answer of class ``k`` the robot holds, to enter at a step of its
-    choosing (or never). ``D`` is the longest time a request of the batch is in flight, so at most
-    ``D`` requests can be in flight over any ``D + 1`` steps... one at a time, and a request keeps its
-    slot while in flight: the slot has ``D + 3 + K`` values instead of one per send step.
+    choosing (or never). ``D`` is the longest time a request of the batch is in flight, so the one
+    request in flight at a time was sent within the last ``D`` steps and its send step modulo
+    ``D + 1`` names it; it keeps that slot while in flight. The slot has ``D + 3 + K`` values
+    instead of one per send step.
     """
 
     D: int
