@@ -422,11 +422,13 @@ def _cmd_report(args: argparse.Namespace) -> int:
     command += ["--seed", str(args.seed)] if args.seed else []
     out = write_report(args.results_dir, args.out, seed=args.seed, command=shlex.join(command))
     print(f"wrote the report of {args.results_dir} to {out}/ (leaderboard.md, index.html, README.md, PNG figures)")
-    from offbench.published import results_drift
+    from offbench.currency import results_other_code
+    from offbench.published import results_drift, results_uncommitted
 
-    drift = results_drift(args.results_dir)
-    if drift:
-        print(drift)
+    for note in (results_drift(args.results_dir), results_other_code(args.results_dir),
+                 results_uncommitted(args.results_dir)):
+        if note:
+            print(note)
     return 0
 
 

@@ -15,7 +15,10 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-__all__ = ["PUBLISHED_VERSIONS", "CONSTRAINTS_FILE", "public_version", "version_drift", "results_drift"]
+__all__ = [
+    "PUBLISHED_VERSIONS", "CONSTRAINTS_FILE", "public_version", "version_drift", "results_drift",
+    "uncommitted_note", "results_uncommitted",
+]
 
 #: The versions run.json records for every run of reports/default and reports/full (python: its
 #: major.minor is compared, as patch releases do not change offbench's numbers).
@@ -66,9 +69,29 @@ def version_drift(recorded: Mapping[str, Any] | Iterable[Mapping[str, Any]], wha
             f"`pip install -e . -c {CONSTRAINTS_FILE}` to reproduce them)")
 
 
-def results_drift(results_dir: str | Path) -> str | None:
-    """:func:`version_drift` of the versions every run of a results directory recorded in its
-    run.json (None when they agree or none is recorded; unreadable runs are left to
+def uncommitted_note(recorded: Mapping[str, Any] | Iterable[Mapping[str, Any]], what: str = "these results") -> str | None:
+    """One line saying how many runs were made from a git checkout with uncommitted changes (their
+    ``git_commit`` ends in ``-dirty``), or None when none was.
+
+    No commit holds the code that made such a run, so checking out the commit it records need not
+    give its tables again: a published report should be made from clean checkouts only.
+
+    Args:
+        recorded: run.json ``versions`` mappings, one per run (or one mapping).
+        what: what was made with them, for the message.
+    """
+    mappings = [recorded] if isinstance(recorded, Mapping) else list(recorded)
+    dirty = [str(m.get("git_commit")) for m in mappings if str(m.get("git_commit") or "").endswith("-dirty")]
+    if not dirty:
+        return None
+    commits = ", ".join(sorted(set(dirty)))
+    return (f"note: {len(dirty)} of {len(mappings)} runs of {what} were made from a checkout with uncommitted "
+            f"changes ({commits}): no commit holds the code that made them, so their tables may not be "
+            "reproducible; rerun them from a clean checkout before publishing them")
+
+
+def _recorded_versions(results_dir: str | Path) -> list[dict[str, Any]]:
+    """The ``versions`` of every run.json of a results directory (unreadable runs are left to
     :func:`offbench.results.load_results` to report)."""
     import json
 
@@ -80,4 +103,18 @@ def results_drift(results_dir: str | Path) -> str | None:
             recorded.append(json.loads(path.read_text()).get("versions") or {})
         except (OSError, ValueError, AttributeError):
             continue
+    return recorded
+
+
+def results_drift(results_dir: str | Path) -> str | None:
+    """:func:`version_drift` of the versions every run of a results directory recorded in its
+    run.json (None when they agree or none is recorded)."""
+    recorded = _recorded_versions(results_dir)
     return version_drift(recorded, "these results") if recorded else None
+
+
+def results_uncommitted(results_dir: str | Path) -> str | None:
+    """:func:`uncommitted_note` of the runs of a results directory (None when every run was made
+    from a clean checkout, or none recorded one)."""
+    recorded = _recorded_versions(results_dir)
+    return uncommitted_note(recorded, "these results") if recorded else None

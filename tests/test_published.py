@@ -8,7 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from offbench.published import CONSTRAINTS_FILE, PUBLISHED_VERSIONS, public_version, version_drift
+from offbench.published import (
+    CONSTRAINTS_FILE,
+    PUBLISHED_VERSIONS,
+    public_version,
+    uncommitted_note,
+    version_drift,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -78,3 +84,26 @@ def test_the_report_and_the_cli_say_so(tmp_path):
     assert line is not None and "pandas 9.0.0 (published: 3.1.2)" in line
     (run / RUN_FILE).write_text(json.dumps({"versions": PUBLISHED_VERSIONS}))
     assert results_drift(str(tmp_path)) is None
+
+
+def test_runs_from_a_checkout_with_uncommitted_changes_are_named_and_counted(tmp_path):
+    import json
+
+    from offbench.published import results_uncommitted
+    from offbench.schema import RUN_FILE
+
+    clean = dict(PUBLISHED_VERSIONS, git_commit="0b7f919")
+    dirty = dict(PUBLISHED_VERSIONS, git_commit="7997f81-dirty")
+    assert uncommitted_note([clean, clean]) is None
+    assert uncommitted_note([clean, dict(PUBLISHED_VERSIONS)]) is None  # no git checkout: nothing to say
+    line = uncommitted_note([clean, dirty, dirty], "these tables")
+    assert line is not None and "\n" not in line
+    assert line.startswith("note: 2 of 3 runs of these tables") and "(7997f81-dirty)" in line
+    for name, versions in (("a", clean), ("b", dirty)):
+        run = tmp_path / f"Faces-v0__{name}__seed0"
+        run.mkdir()
+        (run / RUN_FILE).write_text(json.dumps({"versions": versions}))
+    assert "1 of 2 runs" in results_uncommitted(str(tmp_path))
+    (tmp_path / "Faces-v0__b__seed0" / RUN_FILE).write_text(json.dumps({"versions": clean}))
+    assert results_uncommitted(str(tmp_path)) is None
+

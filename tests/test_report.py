@@ -370,6 +370,23 @@ def test_provenance_says_how_it_was_made(results, report):
     assert "stratified bootstrap (scipy.stats.bootstrap" in provenance and f"{REPS} resamples, seed 0" in provenance
     # all-robot and the oracle ran once: the report warns.
     assert "**Warning:** Faces-v0: oracle, all-robot ran with a single seed" in _plain(provenance)
+    # Made by the code installed now: no note that they were not.
+    assert "other code than this checkout's" not in provenance
+
+
+def test_a_report_of_runs_made_by_other_code_says_which(results, tmp_path, capsys):
+    """A table made by code that has changed since is not what this checkout gives: the report and
+    the command name the runs, so a stale table is not published unnoticed."""
+    copy = _copy(results, tmp_path)
+    run_file = next(copy.glob("Faces-v0__random__seed0*")) / "run.json"
+    run = json.loads(run_file.read_text())
+    run["fingerprint"]["algo_source"]["code"] = "0" * 64
+    run_file.write_text(json.dumps(run))
+    assert main(["report", str(copy), "--out", str(tmp_path / "out")]) == 0
+    note = next(line for line in capsys.readouterr().out.splitlines() if "other code" in line)
+    assert note.startswith("note: 1 of ") and f"{run_file.parent.name}: policy" in note
+    provenance = _section((tmp_path / "out" / "leaderboard.md").read_text(), "Provenance")
+    assert f"{run_file.parent.name}: policy" in _plain(provenance)
 
 
 class _Page(HTMLParser):

@@ -17,7 +17,8 @@ import pandas as pd
 
 from offbench.errors import first_line
 from offbench.provenance import versions
-from offbench.published import version_drift
+from offbench.currency import other_code_note
+from offbench.published import uncommitted_note, version_drift
 from offbench.report.analysis import CONFIDENCE, Analysis, BlockResult, CapacitySweep
 from offbench.report.render import Block, Table
 
@@ -290,6 +291,10 @@ def _provenance(analysis: Analysis, command: str) -> list[Block]:
     drift = version_drift(recorded, "these runs") if recorded else None
     if drift:
         items.append(drift.removeprefix("note: "))
+    for note in (other_code_note(results.runs, "these tables"),
+                 uncommitted_note(recorded, "these tables") if recorded else None):
+        if note:
+            items.append(note.removeprefix("note: "))
     episodes = results.episodes
     seeds = sorted(set(episodes["seed"].tolist()))
     items.append(
