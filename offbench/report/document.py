@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from offbench.currency import other_code_note
 from offbench.errors import first_line
 from offbench.provenance import versions
-from offbench.currency import other_code_note
 from offbench.published import uncommitted_note, version_drift
 from offbench.report.analysis import CONFIDENCE, Analysis, BlockResult, CapacitySweep
 from offbench.report.render import Block, Table
